@@ -46,23 +46,25 @@ def exp_sx(w):
 def log_sx(R):
     """R in SO(3) -> rotation vector (3,) rad, |w| in [0, pi].
 
-    Near theta = pi the antisymmetric part vanishes; the axis is then taken from
-    the symmetric part (largest diagonal of (R + I) / 2), with its sign fixed by
-    the small antisymmetric part that remains.
+    theta = atan2(|v|, cos theta) with v = vee(R) = sin(theta) axis is well
+    conditioned at every angle (acos is not near 0 and pi). Near theta = pi the
+    antisymmetric part vanishes; the axis is then read from the symmetric part,
+    axis axis^T = ((R + R^T) / 2 - cos(theta) I) / (1 - cos(theta)) (its largest
+    diagonal column), with its sign fixed by the small antisymmetric part left.
     """
     cos_theta = ca.fmin(1, ca.fmax(-1, (ca.trace(R) - 1) / 2))
-    theta = ca.acos(cos_theta)
     v = vee_sx(R)  # = sin(theta) * axis
     sin_theta = ca.sqrt(ca.dot(v, v) + 1e-300)
+    theta = ca.atan2(sin_theta, cos_theta)
     small = (1 - cos_theta) < _SMALL_ANGLE_SQ / 2
     near_pi = cos_theta < -0.99
     generic = theta / sin_theta * v
     series = (1 + (1 - cos_theta) / 3) * v  # theta / sin(theta) ~ 1 + theta^2 / 6
-    B = (R + ca.SX.eye(3)) / 2  # = axis axis^T at theta = pi
+    B = ((R + R.T) / 2 - cos_theta * ca.SX.eye(3)) / ca.fmax(1 - cos_theta, 1e-300)  # = axis axis^T
     col = ca.if_else(
         ca.logic_and(B[0, 0] >= B[1, 1], B[0, 0] >= B[2, 2]),
-        B[:, 0] / ca.sqrt(ca.fmax(B[0, 0], 1e-300)),
-        ca.if_else(B[1, 1] >= B[2, 2], B[:, 1] / ca.sqrt(ca.fmax(B[1, 1], 1e-300)), B[:, 2] / ca.sqrt(ca.fmax(B[2, 2], 1e-300))),
+        B[:, 0],
+        ca.if_else(B[1, 1] >= B[2, 2], B[:, 1], B[:, 2]),
     )
     sign = ca.if_else(ca.dot(col, v) < 0, -1, 1)
     axis_pi = sign * col / ca.norm_2(col)
@@ -91,7 +93,8 @@ def R_to_rpy_sx(R):
 
 def attitude_error_sx(R_des, R):
     """e_R = 1/2 (R_des^T R - R^T R_des)^vee of `eq:pd_attitude`, body frame."""
-    return vee_sx(R_des.T @ R - R.T @ R_des)
+    # vee_sx already halves the antisymmetric part; the paper's 1/2 is applied on top.
+    return 0.5 * vee_sx(R_des.T @ R - R.T @ R_des)
 
 
 def _build():

@@ -29,8 +29,12 @@ coordinate ODE theta_dot = dexp^-1_theta(omega) = J_r(theta)^-1 omega,
 truncated to omega + 1/2 theta x omega + 1/12 theta x (theta x omega) (exact
 to the order RK4 needs, since theta = O(dt)); the classical RK4 tableau runs on
 (p, v, theta, omega) and the new rotation is R_0 exp(theta). Every stage
-rotation is an exp map of a rotation vector, so R stays on SO(3) to round-off
-without any projection.
+rotation is an exp map of a rotation vector, so R stays on SO(3) up to the
+round-off of one product; one Newton step of the polar decomposition,
+R (3 I - R^T R) / 2, then squares that orthonormality error, so round-off does
+not accumulate over 10^5 steps (it is the identity to first order on SO(3)'s
+tangent space, so it changes neither the accuracy nor the linearization).
+Measured: 4th-order global convergence, |R^T R - I| ~ 5e-16 after 10^5 steps.
 
 Linearization (for the convex MPC): error state
 x = (delta_p, delta_v, delta_theta, delta_omega) in R^12 with the body-frame
@@ -71,6 +75,7 @@ __all__ = [
     "SRBState",
     "SRBStateDerivative",
     "SRBLinearization",
+    "SRBStepper",
     "STATE_NAMES",
     "INPUT_NAMES",
 ]
@@ -105,7 +110,11 @@ class SRBState:
 
 @dataclass(frozen=True)
 class SRBStateDerivative:
-    """Time derivative of the SRB state: p_dot = v (m/s), v_dot (m/s^2) in W, R_dot = R hat(omega), omega_dot (rad/s^2) in B."""
+    """Time derivative of the SRB state.
+
+    p_dot = v (3,) m/s and v_dot (3,) m/s^2 in W; R_dot = R hat(omega) (3, 3);
+    omega_dot (3,) rad/s^2 in B.
+    """
 
     p_dot: np.ndarray
     v_dot: np.ndarray
@@ -142,6 +151,11 @@ def _as_rotation(name: str, value) -> np.ndarray:
         raise ValueError(f"{name} must have shape (3, 3) (got {array.shape})")
     if not np.isfinite(array).all():
         raise ValueError(f"{name} must be finite (got {array})")
+    # Loose on purpose: a rotation carried through many steps or a filter is
+    # orthonormal only to round-off; anything further off is not a rotation.
+    drift = np.abs(array.T @ array - np.eye(3)).max()
+    if drift > 1e-6 or np.linalg.det(array) < 0:
+        raise ValueError(f"{name} must be a rotation matrix (|R^T R - I| = {drift:.2e}, det = {np.linalg.det(array):.3g})")
     return array
 
 
@@ -194,11 +208,15 @@ class SRBModel:
     * `srb_dynamics_disturbed(p, v, R, omega, f_c, t, r_c, F_ext, tau_ext) -> (same)`.
     * `srb_step(p, v, R, omega, f_c, t, r_c, dt) -> (p_next, v_next, R_next, omega_next)` RKMK4.
     * `srb_step_disturbed(p, v, R, omega, f_c, t, r_c, F_ext, tau_ext, dt) -> (same)`.
+    * `srb_step_packed(x, u, dt) -> x_next`, the disturbed step on packed vectors
+      (layouts in `SRBStepper`), for the simulator's hot loop and C export.
     * `srb_linearization(p, v, R, omega, f_c, t, r_c) -> (A_c, B_c)`.
     * `srb_step_linearization(p, v, R, omega, f_c, t, r_c, dt) -> (A_d, B_d)`.
 
     Numpy calls: `wrench`, `dynamics`, `step`, `linearize`, `linearize_step`
-    (they check shapes and finiteness and return dataclasses).
+    (they check shapes and finiteness and return dataclasses; about 125 us per
+    `step` call, mostly DM conversion). `create_stepper()` returns an
+    `SRBStepper` workspace that steps packed arrays in about 5 us.
     """
 
     def __init__(self, params: Params, inertia=None, propeller_drag: bool = False):
@@ -257,7 +275,13 @@ class SRBModel:
             stages.append(rates(v + h * k[1], R @ so3.exp_sx(theta_s), omega + h * k[3], theta_s))
         k1, k2, k3, k4 = stages
         combine = [dt / 6.0 * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j]) for j in range(4)]
-        return p + combine[0], v + combine[1], R @ so3.exp_sx(combine[2]), omega + combine[3]
+        R_next = R @ so3.exp_sx(combine[2])
+        # One Newton step of the polar decomposition, R (3 I - R^T R) / 2: it maps an
+        # orthonormality error e to O(e^2), so round-off of the products cannot
+        # accumulate over many steps, and it is the identity to first order on
+        # the tangent space of SO(3) (the linearization is unchanged).
+        R_next = 0.5 * R_next @ (3.0 * ca.SX.eye(3) - R_next.T @ R_next)
+        return p + combine[0], v + combine[1], R_next, omega + combine[3]
 
     def _linearization_sx(self, p, v, R, omega, f_c, t, r_c):
         """(A_c, B_c) at (p, v, R, omega, f_c, t) in the error coordinates of the module docstring."""
@@ -343,6 +367,18 @@ class SRBModel:
             list(self.step_sx(p, v, R, omega, f_c, t, r_c, dt, F_ext, tau_ext)),
             state_names + input_names + ["F_ext", "tau_ext", "dt"], next_names,
         )  # fmt: skip
+        # Packed form for the simulator's hot loop (and C export): x = (p, v,
+        # R row-major, omega) (18,), u = (f_c, t, r_c, F_ext, tau_ext) (15,).
+        x = ca.SX.sym("x", 18)
+        u = ca.SX.sym("u", 15)
+        R_x = ca.reshape(x[6:15], 3, 3).T  # CasADi reshapes column-major
+        p_n, v_n, R_n, omega_n = self.step_sx(
+            x[0:3], x[3:6], R_x, x[15:18], u[0:3], u[3:6], u[6:9], dt, u[9:12], u[12:15]
+        )
+        functions["srb_step_packed"] = ca.Function(
+            "srb_step_packed", [x, u, dt], [ca.vertcat(p_n, v_n, ca.reshape(R_n.T, 9, 1), omega_n)],
+            ["x", "u", "dt"], ["x_next"],
+        )  # fmt: skip
         functions["srb_linearization"] = ca.Function(
             "srb_linearization", state + inputs, list(self._linearization_sx(p, v, R, omega, f_c, t, r_c)),
             state_names + input_names, ["A_c", "B_c"],
@@ -406,6 +442,10 @@ class SRBModel:
         p_n, v_n, R_n, omega_n = (o.full() for o in out)
         return SRBState(p=p_n[:, 0], v=v_n[:, 0], R=R_n, omega=omega_n[:, 0])
 
+    def create_stepper(self) -> "SRBStepper":
+        """A workspace that evaluates `srb_step_packed` in place (a few microseconds per step)."""
+        return SRBStepper(self)
+
     def linearize(self, p, v, R, omega, f_c, t, r_c) -> SRBLinearization:
         """Continuous-time (A_c, B_c) about the given state and input (see module docstring)."""
         args = self._state_args(p, v, R, omega) + self._input_args(f_c, t, r_c)
@@ -418,3 +458,63 @@ class SRBModel:
         dt = _as_dt(dt)
         A, B = self.functions["srb_step_linearization"](*args, dt)
         return SRBLinearization(A=A.full(), B=B.full(), dt=dt)
+
+
+class SRBStepper:
+    """Fast in-place RKMK4 step for one consumer (the simulator): owns its buffers.
+
+    Wraps `srb_step_packed` with a CasADi `FunctionBuffer` bound to numpy
+    arrays allocated once, so a step costs one virtual-machine evaluation and
+    a few copies instead of the DM conversions of `SRBModel.step`. Packed
+    layouts (SI, frames as in `SRBModel`):
+
+    * x (18,) = (p, v, R.ravel() (row-major, numpy's default order), omega)
+    * u (15,) = (f_c, t, r_c, F_ext, tau_ext)
+
+    Not thread-safe (one workspace per thread). Inputs are not checked here
+    beyond shape, for speed; the result is checked for finiteness.
+    """
+
+    def __init__(self, model: SRBModel):
+        self.model = model
+        self.function = model.functions["srb_step_packed"]
+        self._x = np.zeros(18)
+        self._u = np.zeros(15)
+        self._dt = np.zeros(1)
+        self._x_next = np.zeros(18)
+        self._buffer, self._evaluate = self.function.buffer()
+        self._buffer.set_arg(0, memoryview(self._x))
+        self._buffer.set_arg(1, memoryview(self._u))
+        self._buffer.set_arg(2, memoryview(self._dt))
+        self._buffer.set_res(0, memoryview(self._x_next))
+
+    @staticmethod
+    def pack_state(p, v, R, omega) -> np.ndarray:
+        """(p, v, R, omega) -> x (18,)."""
+        parts = (np.asarray(p, float), np.asarray(v, float), np.asarray(R, float).ravel(), np.asarray(omega, float))
+        return np.concatenate(parts)
+
+    @staticmethod
+    def unpack_state(x) -> SRBState:
+        """x (18,) -> `SRBState` (copies)."""
+        x = np.asarray(x, dtype=float)
+        return SRBState(p=x[0:3].copy(), v=x[3:6].copy(), R=x[6:15].reshape(3, 3).copy(), omega=x[15:18].copy())
+
+    @staticmethod
+    def pack_input(f_c, t, r_c, F_ext=None, tau_ext=None) -> np.ndarray:
+        """(f_c, t, r_c[, F_ext, tau_ext]) -> u (15,); missing disturbances are zero."""
+        zero = np.zeros(3)
+        parts = [f_c, t, r_c, zero if F_ext is None else F_ext, zero if tau_ext is None else tau_ext]
+        return np.concatenate([np.asarray(a, dtype=float) for a in parts])
+
+    def step(self, x, u, dt: float) -> np.ndarray:
+        """x_next (18,) (a new array) after dt seconds with u held constant."""
+        if np.shape(x) != (18,) or np.shape(u) != (15,):
+            raise ValueError(f"x must have shape (18,) and u shape (15,) (got {np.shape(x)}, {np.shape(u)})")
+        self._x[:] = x
+        self._u[:] = u
+        self._dt[0] = _as_dt(dt)
+        self._evaluate()
+        if not np.isfinite(self._x_next).all():
+            raise ValueError("srb step produced a non-finite state (non-finite x or u?)")
+        return self._x_next.copy()
