@@ -49,7 +49,7 @@ class StateEstimate:
         object.__setattr__(self, "R", R)
 
     def is_finite(self) -> bool:
-        return all(np.all(np.isfinite(getattr(self, n))) for n in ("p", "v", "R", "omega", "q", "qd"))
+        return all(np.isfinite(getattr(self, n)).all() for n in ("p", "v", "R", "omega", "q", "qd"))
 
 
 @dataclass(frozen=True)

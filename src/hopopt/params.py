@@ -171,7 +171,7 @@ class HFAGains:
     friction_polygon_sides: int
     joint_kp_flight: float  # N m/rad
     joint_kd_flight: float  # N m s/rad
-    residual_regularization: float  # 1/N^2
+    residual_regularization: float  # m^2, weighs ||delta_t||^2 against the moment error
 
 
 @dataclass(frozen=True)
@@ -246,7 +246,7 @@ _SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "friction_polygon_sides": ("int", "-", "positive"),
         "joint_kp_flight": ("float", "N m/rad", "positive"),
         "joint_kd_flight": ("float", "N m s/rad", "nonnegative"),
-        "residual_regularization": ("float", "1/N^2", "positive"),
+        "residual_regularization": ("float", "m^2", "positive"),
     },
 }
 

@@ -1,0 +1,616 @@
+"""Hierarchical force allocation (paper Sec. III-C): stance leg QP, propeller residual QP, flight allocation.
+
+Implements `eq:stance_force_qp` (leg first), `eq:leg_mapping`,
+`tau_leg_alloc = r_c x f_c_cmd`, `eq:tau_residual` and `eq:prop_residual_lsq`,
+solved with ProxSuite dense QPs that each allocator allocates once and
+warm-starts. All QP data (H, g, C, l, u in ProxSuite's form
+`min 1/2 x^T H x + g^T x  s.t.  l <= C x <= u`) and all post-processing come
+from named CasADi SX Functions, so the generated C code is the same math:
+
+* `hfa_stance_qp_data(f_cz_des, tau_des, r_c, R, J) -> H, g, C, l, u, f_cz_cmd, f_cz_max, f_cz_scaled, solve_needed`
+* `hfa_stance_force_output(y, f_cz_cmd, tau_des, r_c, R, J) -> f_c_cmd, tau_m, tau_leg_alloc, tau_res, alpha, friction_bound_active, torque_bound_active`
+* `hfa_propeller_qp_data(tau_res, R) -> H, g, C, l, u`
+* `hfa_propeller_output(delta_t, R) -> thrusts, delta_t_cmd, tau_rotor, alpha, thrust_bound_active`
+
+Choices the paper leaves open (each repeated where it is coded):
+
+* **(roll, pitch) extraction `(.)_rp`.** The components of a world-frame
+  moment along the body x and y axes, `(tau)_rp = [R e_x, R e_y]^T tau`,
+  i.e. everything but the component about the body z axis. The attitude law
+  has zero yaw gains, so `tau_des` has no body-z part; the rotors cannot make
+  any moment about `d_t = R e_3` (no drag in the allocator model, as in the
+  paper), so `(M_t dt)_rp = (M_t^B dt)_xy` is exact and the body-z part is the
+  uncontrolled yaw. The same projection is used in the leg QP, in the
+  residual and in the rotor QP.
+* **Friction disk.** `||f_xy|| <= mu f_cz` is replaced by the regular
+  N-gon inscribed in it (N = `params.hfa.friction_polygon_sides`, vertices at
+  the world azimuths 2 pi k / N): rows `n_k . f_xy <= mu f_cz cos(pi/N)`.
+  Inscribed, so every polygon force is inside the true disk; it loses at most
+  the fraction `1 - cos(pi/N)` of the disk radius (7.6 % for N = 8, the
+  default). On the QP optimum this costs at most
+  `(1 - cos(pi/N)) ||(r_c x [f_xy*; 0])_rp||` of the roll/pitch moment error,
+  f_xy* the exact-disk optimum (`friction_polygon_moment_error_bound`): the
+  scaled point `cos(pi/N) f_xy*` is polygon- and torque-feasible (convex
+  combination with the feasible f_xy = 0). The polygon rows' lower bounds are
+  redundant (`-(mu f_cz + 1 N)`, `-(mu + 1)` in the scaled QP below), so
+  every row is finite and two-sided (no infinities in the generated C).
+* **Torque-infeasible vertical force.** f_xy = 0 must satisfy the torque rows
+  before the QP is posed. If `f_cz_des` alone breaks them, it is scaled to the
+  largest feasible value `f_cz_max = tau_max / max_j |(J^T R^T e_z)_j|`
+  (closed form), f_xy = 0, no QP is solved, and `f_cz_scaled` says so. With
+  `f_cz_cmd = 0` (the paper's max(0, .) active) the polygon is a point and no
+  QP is solved either. The solver is never handed an infeasible QP.
+* **Stance QP scaling.** The objective is `||A f_xy + b||^2` with
+  A = P hat(r_c) [e_x e_y] (2 x 2). The QP handed to ProxSuite is posed in
+  the friction usage `y = f_xy / f_cz_cmd` (dimensionless, polygon rows
+  `n_k . y <= mu cos(pi/N)` of fixed size), with the objective divided by
+  `s = f_cz (f_cz |A|_F^2 + |A|_F |b|)` and the torque rows divided by
+  tau_max, so H, g and the rows are O(1) at any vertical force. Posed in
+  newtons, a stance with a few millinewtons of vertical force (start and end
+  of stance) has a friction polygon 1e-4 the size of the torque rows and
+  ProxSuite declares it infeasible or stops far from the optimum; scaled, it
+  solves at every force. The optimum is the same (positive scalings).
+* **Stance QP conditioning.** A is singular only when r_c is horizontal,
+  which the 3-RSR cannot reach with the foot below the hips, so H is positive
+  definite in stance and needs no regularization (so "leg first" is exact: a
+  feasible unconstrained optimum realizes the roll/pitch demand to solver
+  precision).
+* **Propeller regularization.** `(M_t dt)_rp` has rank 2 in 3 variables (the
+  collective direction is free), so the objective adds
+  `lambda ||dt||^2` with lambda = `params.hfa.residual_regularization`
+  (1e-6 by default; it weighs N^2 against the (N m)^2 of the moment error,
+  so its unit is m^2, not the 1/N^2 the parameter file states). It picks the
+  minimum-norm deviation,
+  i.e. no collective change: with a zero residual the rotors stay at
+  T_base / 3 each. It shrinks the realized moment by about
+  lambda / sigma_min(M)^2 (2e-5 relative by default).
+* **Baseline moment.** As in the paper the rotor QP allocates `dt` only; the
+  baseline `T_base / 3` on each rotor produces no moment for a symmetric Y
+  layout (sum r_i parallel to e_3), which the default geometry is.
+* **Exact feasibility of the output.** ProxSuite meets its constraints to
+  `eps_abs`. The output Functions scale the QP solution toward 0 (always
+  feasible) by the largest `alpha` in [0, 1] that satisfies every row
+  exactly, and clip hip torques and thrusts to their limits (a round-off
+  guard), so the commands never break a bound.
+* **Solver failure.** A status other than solved, or a non-finite solution,
+  falls back to f_xy = 0 (stance) or dt = 0 (rotors at T_base / 3); the
+  result says `fallback` and the next solve starts cold.
+* **Activity flags.** A bound counts as active within `ACTIVE_TOLERANCE`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from enum import IntEnum
+
+import casadi as ca
+import numpy as np
+import proxsuite
+
+from hopopt.hfa.planner import BufferedFunction
+from hopopt.models.rotors import Rotors
+from hopopt.models.so3 import hat_sx
+from hopopt.params import Params
+
+__all__ = [
+    "QPStatus",
+    "StanceForceResult",
+    "PropellerResult",
+    "FlightAllocationResult",
+    "StanceAllocator",
+    "PropellerAllocator",
+    "stance_leg_force",
+    "propeller_residual",
+    "flight_allocation",
+    "friction_polygon",
+    "friction_polygon_moment_error_bound",
+    "rp_projection_sx",
+    "build_functions",
+    "ACTIVE_TOLERANCE",
+    "ZERO_FORCE",
+]
+
+# A bound counts as active when the slack is below this (N for forces and
+# thrusts, N m for torques): far above the solver's 1e-9, far below any
+# physically meaningful margin.
+ACTIVE_TOLERANCE = 1e-6
+
+# Below this vertical force (N) the friction polygon is a point: f_xy = 0, no QP.
+ZERO_FORCE = 1e-9
+
+# Solver settings: a tight absolute tolerance (the QPs are 2- and 3-variable
+# problems with O(1..100) data, so this costs few iterations) and an iteration
+# cap far above the few tens the warm-started solves take.
+EPS_ABS = 1e-9
+MAX_ITER = 1000
+
+
+class QPStatus(IntEnum):
+    """Outcome of one allocation QP; the integer is what the diagnostics log."""
+
+    SOLVED = 0  # ProxSuite returned PROXQP_SOLVED
+    FAILED = 1  # any other solver outcome or a non-finite solution: fallback used
+    SKIPPED = 2  # no QP needed (vertical force zero or scaled to the torque limit)
+    NOT_RUN = 3  # not this phase's QP, or the step faulted before it
+    DISABLED = 4  # propellers disabled by the controller
+
+
+# --------------------------------------------------------------------------- #
+# Geometry helpers
+# --------------------------------------------------------------------------- #
+
+
+def friction_polygon(sides: int) -> tuple[np.ndarray, float]:
+    """Outward unit normals (sides, 2) of the inscribed regular polygon and its inradius ratio cos(pi / sides).
+
+    Vertices at the world azimuths 2 pi k / sides on the unit circle; edge k
+    has normal angle (2k + 1) pi / sides.
+    """
+    if isinstance(sides, bool) or not isinstance(sides, (int, np.integer)) or sides < 3:
+        raise ValueError(f"sides must be an integer >= 3 (got {sides!r})")
+    angles = (2 * np.arange(sides) + 1) * np.pi / sides
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1), math.cos(math.pi / sides)
+
+
+def friction_polygon_moment_error_bound(sides: int, moment_of_disk_optimum: float) -> float:
+    """Upper bound (N m) on how much larger the polygon QP's roll/pitch moment error is than the exact disk's.
+
+    `moment_of_disk_optimum` is ||(r_c x [f_xy*; 0])_rp|| (N m) of the exact
+    disk optimum f_xy*; the bound is (1 - cos(pi / sides)) times it.
+    """
+    return (1.0 - math.cos(math.pi / sides)) * float(moment_of_disk_optimum)
+
+
+def rp_projection_sx(R):
+    """(2, 3) P = [R e_x, R e_y]^T: (roll, pitch) components of a world-frame moment (body x, y axes)."""
+    return R[:, 0:2].T
+
+
+def _row_scale_sx(slopes, lower, upper):
+    """Largest alpha in [0, 1] with lower <= alpha * slopes <= upper row-wise (0 is assumed feasible)."""
+    alpha = ca.SX(1)
+    for j in range(slopes.shape[0]):
+        s = slopes[j]
+        limit = ca.if_else(s > 0, upper[j] / s, ca.if_else(s < 0, lower[j] / s, 2))
+        alpha = ca.fmin(alpha, limit)
+    return ca.fmax(0, alpha)
+
+
+# --------------------------------------------------------------------------- #
+# CasADi Functions
+# --------------------------------------------------------------------------- #
+
+
+def _stance_rows_sx(f_cz, R, J, normals, inradius_ratio, mu, tau_max):
+    """Physical constraint rows of `eq:stance_force_qp` in f_xy (N): C (N+3, 2), l, u, and J^T R^T.
+
+    Rows: polygon n_k . f_xy <= mu f_cz cos(pi/N) (lower bound the redundant
+    -(mu f_cz + 1 N)); torque -tau_max <= (-J^T R^T [f_xy; f_cz])_j <= tau_max.
+    """
+    JtRt = J.T @ R.T  # tau_m = -J^T R^T f_c
+    G = -JtRt[:, 0:2]
+    torque_offset = -JtRt[:, 2] * f_cz
+    sides = normals.shape[0]
+    C = ca.vertcat(ca.DM(normals), G)
+    polygon_upper = ca.repmat(mu * f_cz * inradius_ratio, sides, 1)
+    polygon_lower = ca.repmat(-(mu * f_cz + 1.0), sides, 1)
+    lower = ca.vertcat(polygon_lower, -tau_max - torque_offset)
+    upper = ca.vertcat(polygon_upper, tau_max - torque_offset)
+    return C, lower, upper, JtRt
+
+
+def build_functions(params: Params) -> dict[str, ca.Function]:
+    """The allocation Functions for one parameter set (limits, mu, polygon, rotor geometry baked in)."""
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+    limits, gains = params.robot.limits, params.hfa
+    tau_max, mu = limits.tau_max, limits.mu
+    normals, inradius_ratio = friction_polygon(gains.friction_polygon_sides)
+    sides = normals.shape[0]
+    options = {"cse": True}
+
+    f_cz_des = ca.SX.sym("f_cz_des")
+    f_cz_cmd = ca.SX.sym("f_cz_cmd")
+    y = ca.SX.sym("y", 2)
+    tau_des = ca.SX.sym("tau_des", 3)
+    tau_res = ca.SX.sym("tau_res", 3)
+    r_c = ca.SX.sym("r_c", 3)
+    R = ca.SX.sym("R", 3, 3)
+    J = ca.SX.sym("J", 3, 3)
+    delta_t = ca.SX.sym("delta_t", 3)
+    P = rp_projection_sx(R)
+    r_hat = hat_sx(r_c)
+
+    # --- stance QP data ------------------------------------------------ #
+    JtRt = J.T @ R.T
+    # f_xy = 0 feasible  <=>  f_cz |(J^T R^T e_z)_j| <= tau_max for every motor j.
+    vertical_gain = ca.fmax(ca.fmax(ca.fabs(JtRt[0, 2]), ca.fabs(JtRt[1, 2])), ca.fabs(JtRt[2, 2]))
+    f_cz_max = tau_max / ca.fmax(vertical_gain, 1e-12)
+    f_cz_scaled = f_cz_des > f_cz_max
+    f_cz = ca.fmin(f_cz_des, f_cz_max)
+    # (r_c x f_c)_rp - (tau_des)_rp = A f_xy + b
+    A = P @ r_hat[:, 0:2]
+    b = P @ r_hat[:, 2] * f_cz - P @ tau_des
+    # Scaled QP (see the module docstring): y = f_xy / f_cz, objective divided by
+    # s = f_cz (f_cz |A|^2 + |A| |b|), torque rows divided by tau_max.
+    f_safe = ca.fmax(f_cz, ZERO_FORCE)
+    norm_A = ca.norm_fro(A)
+    s = ca.fmax(f_safe * (f_safe * norm_A**2 + norm_A * ca.norm_2(b)), 1e-300)
+    C_phys, lower_phys, upper_phys, _ = _stance_rows_sx(f_cz, R, J, normals, inradius_ratio, mu, tau_max)
+    G = C_phys[sides:, :]
+    C = ca.vertcat(ca.DM(normals), f_safe * G / tau_max)
+    lower = ca.vertcat(ca.DM.ones(sides, 1) * -(mu + 1.0), lower_phys[sides:] / tau_max)
+    upper = ca.vertcat(ca.DM.ones(sides, 1) * (mu * inradius_ratio), upper_phys[sides:] / tau_max)
+    H = 2 * f_safe**2 * (A.T @ A) / s
+    g = 2 * f_safe * (A.T @ b) / s
+    solve_needed = ca.logic_and(ca.logic_not(f_cz_scaled), f_cz > ZERO_FORCE)
+    stance_data = ca.Function(
+        "hfa_stance_qp_data",
+        [f_cz_des, tau_des, r_c, R, J],
+        [ca.densify(x) for x in (H, g, C, lower, upper, f_cz, f_cz_max, f_cz_scaled, solve_needed)],
+        ["f_cz_des", "tau_des", "r_c", "R", "J"],
+        ["H", "g", "C", "l", "u", "f_cz_cmd", "f_cz_max", "f_cz_scaled", "solve_needed"],
+        options,
+    )
+
+    # --- stance output: exact feasibility, eq:leg_mapping, tau_leg_alloc, eq:tau_residual
+    C_phys, lower_phys, upper_phys, JtRt = _stance_rows_sx(f_cz_cmd, R, J, normals, inradius_ratio, mu, tau_max)
+    f_xy = f_cz_cmd * y
+    alpha = _row_scale_sx(C_phys @ f_xy, lower_phys, upper_phys)
+    f_c = ca.vertcat(alpha * f_xy, f_cz_cmd)
+    tau_m_raw = -JtRt @ f_c
+    tau_m = ca.fmin(tau_max, ca.fmax(-tau_max, tau_m_raw))
+    tau_leg_alloc = ca.cross(r_c, f_c)
+    polygon_slack = ca.DM(normals) @ f_c[0:2] - mu * f_cz_cmd * inradius_ratio
+    friction_active = ca.logic_and(f_cz_cmd > ZERO_FORCE, ca.mmax(polygon_slack) >= -ACTIVE_TOLERANCE)
+    torque_active = ca.mmax(ca.fabs(tau_m_raw)) >= tau_max - ACTIVE_TOLERANCE
+    stance_output = ca.Function(
+        "hfa_stance_force_output",
+        [y, f_cz_cmd, tau_des, r_c, R, J],
+        [ca.densify(x) for x in (f_c, tau_m, tau_leg_alloc, tau_des - tau_leg_alloc, alpha, friction_active, torque_active)],
+        ["y", "f_cz_cmd", "tau_des", "r_c", "R", "J"],
+        ["f_c_cmd", "tau_m", "tau_leg_alloc", "tau_res", "alpha", "friction_bound_active", "torque_bound_active"],
+        options,
+    )
+
+    # --- propeller QP data --------------------------------------------- #
+    rotors = Rotors(params)
+    M = ca.DM(rotors.moment_map_body[0:2, :])  # (M_t dt)_rp = R[:, :2]^T R M_t^B dt = (M_t^B dt)_xy
+    lam = gains.residual_regularization
+    T_base, t_max, T_max = limits.T_base, limits.t_max, limits.T_max
+    b_res = -P @ tau_res
+    C_prop = ca.DM(np.vstack([np.eye(3), np.ones((1, 3))]))
+    lower_prop = ca.DM([-T_base / 3] * 3 + [-T_base])
+    upper_prop = ca.DM([t_max - T_base / 3] * 3 + [T_max - T_base])
+    H_prop = 2 * (M.T @ M + lam * ca.DM.eye(3))
+    propeller_data = ca.Function(
+        "hfa_propeller_qp_data",
+        [tau_res, R],
+        [ca.densify(ca.SX(x)) for x in (H_prop, 2 * M.T @ b_res, C_prop, lower_prop, upper_prop)],
+        ["tau_res", "R"],
+        ["H", "g", "C", "l", "u"],
+        options,
+    )
+
+    # --- propeller output ---------------------------------------------- #
+    alpha_t = _row_scale_sx(C_prop @ delta_t, lower_prop, upper_prop)
+    dt_cmd = alpha_t * delta_t
+    thrusts = ca.fmin(t_max, ca.fmax(0, T_base / 3 + dt_cmd))
+    tau_rotor = R @ ca.DM(rotors.moment_map_body) @ thrusts
+    thrust_active = ca.logic_or(
+        ca.logic_or(ca.mmax(thrusts) >= t_max - ACTIVE_TOLERANCE, ca.mmin(thrusts) <= ACTIVE_TOLERANCE),
+        ca.sum1(thrusts) >= T_max - ACTIVE_TOLERANCE,
+    )
+    propeller_output = ca.Function(
+        "hfa_propeller_output",
+        [delta_t, R],
+        [ca.densify(x) for x in (thrusts, dt_cmd, tau_rotor, alpha_t, thrust_active)],
+        ["delta_t", "R"],
+        ["thrusts", "delta_t_cmd", "tau_rotor", "alpha", "thrust_bound_active"],
+        options,
+    )
+    return {f.name(): f for f in (stance_data, stance_output, propeller_data, propeller_output)}
+
+
+# --------------------------------------------------------------------------- #
+# Result dataclasses
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True)
+class StanceForceResult:
+    """`eq:stance_force_qp` outcome.
+
+    f_c (3,) N world frame: the feasible contact force on the body,
+    [f_xy_cmd; f_cz_cmd]. tau_m (3,) N m: hip torques J^T (-R^T f_c)
+    (`eq:leg_mapping`). tau_leg_alloc = r_c x f_c and tau_res = tau_des -
+    tau_leg_alloc (`eq:tau_residual`), (3,) N m world frame.
+    """
+
+    f_c: np.ndarray
+    tau_m: np.ndarray
+    tau_leg_alloc: np.ndarray
+    tau_res: np.ndarray
+    f_cz_des: float  # N, as requested
+    f_cz_cmd: float  # N, after the torque-limit scaling
+    f_cz_max: float  # N, largest vertical force with f_xy = 0 inside the torque limit
+    f_cz_scaled: bool  # f_cz_des broke the torque bound alone and was scaled
+    status: QPStatus
+    solver_status: str  # ProxSuite's status name, or "" when no QP was solved
+    iterations: int
+    friction_bound_active: bool
+    torque_bound_active: bool
+    fallback: bool  # the solver failed and f_xy = 0 was used
+    alpha: float  # the exact-feasibility scale applied to the solver's f_xy (1: none)
+    solve_time_us: float  # update + solve wall time, us (0 when no QP)
+
+
+@dataclass(frozen=True)
+class PropellerResult:
+    """`eq:prop_residual_lsq` outcome.
+
+    thrusts (3,) N: t_cmd = T_base/3 1 + dt_cmd. delta_t (3,) N: dt_cmd.
+    tau_rotor (3,) N m world frame: M_t t_cmd, the moment of the commanded
+    thrusts in the allocator's model (no drag).
+    """
+
+    thrusts: np.ndarray
+    delta_t: np.ndarray
+    tau_rotor: np.ndarray
+    status: QPStatus
+    solver_status: str
+    iterations: int
+    thrust_bound_active: bool  # a per-rotor bound or the collective limit is active
+    fallback: bool  # the solver failed and dt = 0 was used
+    alpha: float
+    solve_time_us: float
+
+
+@dataclass(frozen=True)
+class FlightAllocationResult:
+    """Flight allocation: f_c = 0, the rotors track (tau_des)_rp around T_base."""
+
+    f_c: np.ndarray  # (3,) zeros
+    tau_leg_alloc: np.ndarray  # (3,) zeros
+    tau_res: np.ndarray  # (3,) = tau_des
+    propeller: PropellerResult
+
+
+# --------------------------------------------------------------------------- #
+# Allocators (each owns its ProxSuite workspace)
+# --------------------------------------------------------------------------- #
+
+
+_SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+_NO_GUESS = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+_WARM_START = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+
+
+class _DenseQP:
+    """A ProxSuite dense QP allocated once: init on the first solve, then update + warm-started solve."""
+
+    def __init__(self, n: int, n_in: int, eps_abs: float, max_iter: int):
+        if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool) and max_iter >= 1):
+            raise ValueError(f"max_iter must be a positive integer (got {max_iter!r})")
+        if not (np.isfinite(eps_abs) and eps_abs > 0):
+            raise ValueError(f"eps_abs must be positive (got {eps_abs!r})")
+        self.qp = proxsuite.proxqp.dense.QP(n, 0, n_in)
+        self.qp.settings.eps_abs = float(eps_abs)
+        self.qp.settings.eps_rel = 0.0
+        self.qp.settings.max_iter = int(max_iter)
+        self.qp.settings.initial_guess = _WARM_START
+        self.qp.settings.verbose = False
+        self.initialized = False
+
+    def reset(self) -> None:
+        """Forget the warm start: the next solve re-initializes (cold start)."""
+        self.initialized = False
+
+    def solve(self, H, g, C, l, u) -> tuple[np.ndarray | None, str, int, float]:
+        """Solution (None on failure), status name, iterations, wall time in us."""
+        start = time.perf_counter()
+        if self.initialized:
+            self.qp.update(H=H, g=g, C=C, l=l, u=u)
+            self.qp.solve()
+        else:
+            # A cold start must not depend on what the workspace solved before
+            # (reset -> reproducible runs; failure -> no garbage warm start).
+            self.qp.settings.initial_guess = _NO_GUESS
+            self.qp.init(H, g, None, None, C, l, u)
+            self.qp.solve()
+            self.qp.settings.initial_guess = _WARM_START
+            self.initialized = True
+        elapsed_us = (time.perf_counter() - start) * 1e6
+        info = self.qp.results.info
+        x = self.qp.results.x
+        ok = info.status == _SOLVED and bool(np.isfinite(x).all())
+        if not ok:
+            self.initialized = False  # do not warm-start from a failed solve
+        return (x.copy() if ok else None), info.status.name, int(info.iter), elapsed_us
+
+
+def _get_functions(params: Params) -> dict[str, ca.Function]:
+    # Building the Functions takes milliseconds; standalone calls (one solver
+    # per call) reuse them per parameter object. Params are immutable.
+    key = id(params)
+    hit = _FUNCTION_CACHE.get(key)
+    if hit is not None and hit[0] is params:
+        return hit[1]
+    if len(_FUNCTION_CACHE) > 8:
+        _FUNCTION_CACHE.clear()
+    functions = build_functions(params)
+    _FUNCTION_CACHE[key] = (params, functions)
+    return functions
+
+
+_FUNCTION_CACHE: dict[int, tuple[Params, dict[str, ca.Function]]] = {}
+
+
+def _check_vector(name: str, value, n: int) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},) (got {array.shape})")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite (got {array})")
+    return array
+
+
+def _check_matrix(name: str, value) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.shape != (3, 3):
+        raise ValueError(f"{name} must have shape (3, 3) (got {array.shape})")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite")
+    return array
+
+
+def _check_params(params) -> Params:
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be hopopt.params.Params, as returned by hopopt.params.load() (got {type(params).__name__})")
+    return params
+
+
+class StanceAllocator:
+    """Leg-first stance allocation `eq:stance_force_qp` with its own preallocated ProxSuite QP.
+
+    `solve(f_cz_des, tau_des, r_c, R, J) -> StanceForceResult`. One instance
+    per consumer (the controller owns one); consecutive solves are
+    warm-started from the previous solution.
+    """
+
+    def __init__(self, params: Params, eps_abs: float = EPS_ABS, max_iter: int = MAX_ITER):
+        self.params = _check_params(params)
+        functions = _get_functions(params)
+        self.functions = {name: functions[name] for name in ("hfa_stance_qp_data", "hfa_stance_force_output")}
+        self._data = BufferedFunction(self.functions["hfa_stance_qp_data"])
+        self._output = BufferedFunction(self.functions["hfa_stance_force_output"])
+        self.sides = params.hfa.friction_polygon_sides
+        self._qp = _DenseQP(2, self.sides + 3, eps_abs, max_iter)
+        self._zero_xy = np.zeros(2)
+
+    def reset(self) -> None:
+        """Drop the warm start (deterministic restart)."""
+        self._qp.reset()
+
+    def solve(self, f_cz_des, tau_des, r_c, R, J) -> StanceForceResult:
+        """Allocate the stance contact force.
+
+        f_cz_des (N, >= 0): vertical force of `eq:push_impedance_energy`;
+        tau_des (3,) N m and r_c (3,) m: world frame; R (3, 3) body to world;
+        J (3, 3) m/rad: leg Jacobian (body frame).
+        """
+        if isinstance(f_cz_des, bool) or not isinstance(f_cz_des, (int, float, np.floating, np.integer)):
+            raise TypeError(f"f_cz_des must be a real number in N (got {type(f_cz_des).__name__})")
+        if not (math.isfinite(f_cz_des) and f_cz_des >= 0):
+            raise ValueError(f"f_cz_des must be finite and non-negative (got {f_cz_des!r})")
+        return self.solve_unchecked(
+            float(f_cz_des),
+            _check_vector("tau_des", tau_des, 3),
+            _check_vector("r_c", r_c, 3),
+            _check_matrix("R", R),
+            _check_matrix("J", J),
+        )
+
+    def solve_unchecked(self, f_cz_des: float, tau_des, r_c, R, J) -> StanceForceResult:
+        """`solve` without the input checks (the controller's hot path; inputs come from its own Functions)."""
+        H, g, C, l, u, f_cz_cmd, f_cz_max, f_cz_scaled, solve_needed = self._data(f_cz_des, tau_des, r_c, R, J)
+        f_cz_cmd = float(f_cz_cmd)
+        y = self._zero_xy
+        status, solver_status, iterations, solve_time_us, fallback = QPStatus.SKIPPED, "", 0, 0.0, False
+        if solve_needed >= 0.5:
+            x, solver_status, iterations, solve_time_us = self._qp.solve(H, g, C, l, u)
+            if x is None:
+                status, fallback = QPStatus.FAILED, True
+            else:
+                status, y = QPStatus.SOLVED, x
+        f_c, tau_m, tau_leg_alloc, tau_res, alpha, friction_active, torque_active = self._output(
+            y, f_cz_cmd, tau_des, r_c, R, J
+        )
+        return StanceForceResult(
+            f_c=f_c.copy(),
+            tau_m=tau_m.copy(),
+            tau_leg_alloc=tau_leg_alloc.copy(),
+            tau_res=tau_res.copy(),
+            f_cz_des=f_cz_des,
+            f_cz_cmd=f_cz_cmd,
+            f_cz_max=float(f_cz_max),
+            f_cz_scaled=bool(f_cz_scaled >= 0.5),
+            status=status,
+            solver_status=solver_status,
+            iterations=iterations,
+            friction_bound_active=bool(friction_active >= 0.5),
+            torque_bound_active=bool(torque_active >= 0.5),
+            fallback=fallback,
+            alpha=float(alpha),
+            solve_time_us=solve_time_us,
+        )
+
+
+class PropellerAllocator:
+    """Residual propeller allocation `eq:prop_residual_lsq` with its own preallocated ProxSuite QP.
+
+    `solve(tau_res, R) -> PropellerResult`; warm-started like `StanceAllocator`.
+    """
+
+    def __init__(self, params: Params, eps_abs: float = EPS_ABS, max_iter: int = MAX_ITER):
+        self.params = _check_params(params)
+        functions = _get_functions(params)
+        self.functions = {name: functions[name] for name in ("hfa_propeller_qp_data", "hfa_propeller_output")}
+        self._data = BufferedFunction(self.functions["hfa_propeller_qp_data"])
+        self._output = BufferedFunction(self.functions["hfa_propeller_output"])
+        self._qp = _DenseQP(3, 4, eps_abs, max_iter)
+        self._zero_t = np.zeros(3)
+
+    def reset(self) -> None:
+        """Drop the warm start (deterministic restart)."""
+        self._qp.reset()
+
+    def solve(self, tau_res, R) -> PropellerResult:
+        """Thrusts for the residual moment tau_res (3,) N m (world frame) at attitude R (3, 3)."""
+        return self.solve_unchecked(_check_vector("tau_res", tau_res, 3), _check_matrix("R", R))
+
+    def solve_unchecked(self, tau_res, R) -> PropellerResult:
+        """`solve` without the input checks (the controller's hot path)."""
+        H, g, C, l, u = self._data(tau_res, R)
+        x, solver_status, iterations, solve_time_us = self._qp.solve(H, g, C, l, u)
+        if x is None:
+            status, fallback, delta_t = QPStatus.FAILED, True, self._zero_t
+        else:
+            status, fallback, delta_t = QPStatus.SOLVED, False, x
+        thrusts, dt_cmd, tau_rotor, alpha, thrust_active = self._output(delta_t, R)
+        return PropellerResult(
+            thrusts=thrusts.copy(),
+            delta_t=dt_cmd.copy(),
+            tau_rotor=tau_rotor.copy(),
+            status=status,
+            solver_status=solver_status,
+            iterations=iterations,
+            thrust_bound_active=bool(thrust_active >= 0.5),
+            fallback=fallback,
+            alpha=float(alpha),
+            solve_time_us=solve_time_us,
+        )
+
+
+# --------------------------------------------------------------------------- #
+# Standalone calls (one solver per call; convenient for tests and scripts)
+# --------------------------------------------------------------------------- #
+
+
+def stance_leg_force(f_cz_des, tau_des, r_c, R, J, params: Params) -> StanceForceResult:
+    """`eq:stance_force_qp` on a fresh solver (see `StanceAllocator.solve` for the arguments)."""
+    return StanceAllocator(_check_params(params)).solve(f_cz_des, tau_des, r_c, R, J)
+
+
+def propeller_residual(tau_res, R, params: Params) -> PropellerResult:
+    """`eq:prop_residual_lsq` on a fresh solver: thrusts for tau_res (3,) N m world frame at attitude R."""
+    return PropellerAllocator(_check_params(params)).solve(tau_res, R)
+
+
+def flight_allocation(tau_des, R, params: Params) -> FlightAllocationResult:
+    """Flight: f_c = 0, so tau_leg_alloc = 0 and the rotors take tau_res = tau_des around T_base."""
+    tau_des = _check_vector("tau_des", tau_des, 3)
+    propeller = PropellerAllocator(_check_params(params)).solve(tau_des, R)
+    return FlightAllocationResult(f_c=np.zeros(3), tau_leg_alloc=np.zeros(3), tau_res=tau_des.copy(), propeller=propeller)

@@ -1,0 +1,408 @@
+"""HFA allocation: eq:stance_force_qp and eq:prop_residual_lsq invariants, leg first, and scipy cross-checks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize
+
+from hopopt import params as hopopt_params
+from hopopt.hfa.allocation import (
+    PropellerAllocator,
+    QPStatus,
+    StanceAllocator,
+    build_functions,
+    flight_allocation,
+    friction_polygon,
+    friction_polygon_moment_error_bound,
+    propeller_residual,
+    stance_leg_force,
+)
+from hopopt.models.leg3rsr import Leg3RSR
+from hopopt.models.rotors import Rotors
+from hopopt.models.so3 import rpy_to_R
+
+PROPERTY = settings(max_examples=500, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+
+# Tolerance on "a bound holds": the outputs are made exactly feasible, so only round-off remains.
+ROUND_OFF = 1e-9
+
+
+@pytest.fixture(scope="module")
+def params():
+    return hopopt_params.load()
+
+
+@pytest.fixture(scope="module")
+def leg(params):
+    return Leg3RSR(params)
+
+
+@pytest.fixture(scope="module")
+def rotors(params):
+    return Rotors(params)
+
+
+# --------------------------------------------------------------------------- #
+# Random stance situations over the workspace
+# --------------------------------------------------------------------------- #
+
+_PARAMS = hopopt_params.load()
+_LEG = Leg3RSR(_PARAMS)
+
+
+@st.composite
+def stance_case(draw, max_moment=30.0, max_force=600.0, zero_force=True):
+    """(f_cz_des, tau_des, r_c, R, J): a reachable compressed foot, a tilted trunk, a saturated-PD-sized moment."""
+    l0 = _PARAMS.robot.l0
+    length = draw(st.floats(l0 - 0.10, l0))
+    tilt = draw(st.floats(0.0, math.radians(30)))
+    azimuth = draw(st.floats(-math.pi, math.pi))
+    p_foot = length * np.array([math.sin(tilt) * math.cos(azimuth), math.sin(tilt) * math.sin(azimuth), -math.cos(tilt)])
+    assume(_LEG.reachable(p_foot))
+    R = rpy_to_R([draw(st.floats(-0.5, 0.5)), draw(st.floats(-0.5, 0.5)), draw(st.floats(-math.pi, math.pi))])
+    q = _LEG.ik(p_foot)
+    J = _LEG.jacobian(q)
+    tau_b = np.array([draw(st.floats(-max_moment, max_moment)), draw(st.floats(-max_moment, max_moment)), 0.0])
+    f_cz = draw(st.one_of(st.just(0.0), st.floats(0.0, max_force)) if zero_force else st.floats(0.0, max_force))
+    return f_cz, R @ tau_b, R @ p_foot, R, J
+
+
+def qp_terms(f_cz, tau_des, r_c, R, J):
+    """Independent numpy form of eq:stance_force_qp: objective A f_xy + b, torque rows G f_xy + h."""
+    P = R[:, :2].T  # (roll, pitch): body x and y components of a world moment
+    r_hat = np.array([[0, -r_c[2], r_c[1]], [r_c[2], 0, -r_c[0]], [-r_c[1], r_c[0], 0]])
+    A = P @ r_hat[:, :2]
+    b = P @ r_hat[:, 2] * f_cz - P @ tau_des
+    JtRt = J.T @ R.T
+    return A, b, -JtRt[:, :2], -JtRt[:, 2] * f_cz, P
+
+
+def leg_torques(f_c, R, J):
+    return J.T @ (-R.T @ f_c)  # eq:leg_mapping
+
+
+# --------------------------------------------------------------------------- #
+# Stance QP
+# --------------------------------------------------------------------------- #
+
+
+@PROPERTY
+@given(case=stance_case())
+def test_stance_force_respects_friction_polygon_and_torque_bound(params, case):
+    f_cz_des, tau_des, r_c, R, J = case
+    result = stance_leg_force(f_cz_des, tau_des, r_c, R, J, params)
+    mu, tau_max = params.robot.limits.mu, params.robot.limits.tau_max
+    normals, ratio = friction_polygon(params.hfa.friction_polygon_sides)
+    f_c = result.f_c
+    assert result.status in (QPStatus.SOLVED, QPStatus.SKIPPED) and not result.fallback
+    assert f_c[2] == result.f_cz_cmd <= f_cz_des
+    assert np.all(normals @ f_c[:2] <= mu * f_c[2] * ratio + ROUND_OFF)  # inscribed polygon
+    assert np.linalg.norm(f_c[:2]) <= mu * f_c[2] + ROUND_OFF  # hence the true disk
+    tau_m = leg_torques(f_c, R, J)
+    assert np.max(np.abs(tau_m)) <= tau_max + ROUND_OFF
+    np.testing.assert_allclose(result.tau_m, tau_m, atol=1e-12)
+    assert np.max(np.abs(result.tau_m)) <= tau_max
+    # The vertical force is only changed when it breaks the torque bound alone.
+    JtRt_z = (J.T @ R.T)[:, 2]
+    f_cz_max = tau_max / np.max(np.abs(JtRt_z))
+    assert result.f_cz_max == pytest.approx(f_cz_max, rel=1e-12)
+    if f_cz_des > f_cz_max:
+        assert result.f_cz_scaled and result.f_cz_cmd == pytest.approx(f_cz_max, rel=1e-14)
+        assert np.all(f_c[:2] == 0) and result.status == QPStatus.SKIPPED and result.torque_bound_active
+    else:
+        assert not result.f_cz_scaled and result.f_cz_cmd == f_cz_des
+    # eq:tau_residual, with tau_leg_alloc = r_c x f_c
+    np.testing.assert_allclose(result.tau_leg_alloc, np.cross(r_c, f_c), atol=1e-12)
+    np.testing.assert_allclose(result.tau_res, tau_des - result.tau_leg_alloc, atol=1e-12)
+    # Thrusts for that residual respect their bounds.
+    rotor = propeller_residual(result.tau_res, R, params)
+    limits = params.robot.limits
+    assert np.all(rotor.thrusts >= 0) and np.all(rotor.thrusts <= limits.t_max)
+    assert rotor.thrusts.sum() <= limits.T_max + ROUND_OFF
+
+
+@PROPERTY
+@given(
+    case=stance_case(),
+    load=st.floats(0.01, 0.9),
+    z_moment=st.floats(-5, 5),
+    fraction=st.floats(0, 0.95),
+    angle=st.floats(-math.pi, math.pi),
+)
+def test_leg_first_when_unconstrained_optimum_is_feasible(params, case, load, z_moment, fraction, angle):
+    """A demand the leg can meet inside its limits is met by the leg alone; the rotors stay at T_base / 3."""
+    _, _, r_c, R, J = case
+    limits = params.robot.limits
+    f_cz = load * limits.tau_max / np.max(np.abs((J.T @ R.T)[:, 2]))  # a fraction of the torque-limited force
+    _, ratio = friction_polygon(params.hfa.friction_polygon_sides)
+    f_xy = fraction * ratio * limits.mu * f_cz * np.array([math.cos(angle), math.sin(angle)])
+    f_target = np.array([f_xy[0], f_xy[1], f_cz])
+    assume(np.max(np.abs(leg_torques(f_target, R, J))) < limits.tau_max - 1e-3)
+    # tau_des whose roll/pitch part f_target realizes exactly, plus any body-z (yaw) part.
+    tau_des = np.cross(r_c, f_target) + z_moment * R[:, 2]
+    A, b, *_ = qp_terms(f_cz, tau_des, r_c, R, J)
+    np.testing.assert_allclose(np.linalg.solve(A, -b), f_xy, atol=1e-8)  # it is the unconstrained optimum
+    result = stance_leg_force(f_cz, tau_des, r_c, R, J, params)
+    assert result.status == QPStatus.SOLVED and not result.friction_bound_active and not result.torque_bound_active
+    np.testing.assert_allclose(result.f_c, f_target, atol=1e-6)
+    P = R[:, :2].T
+    np.testing.assert_allclose(P @ result.tau_leg_alloc, P @ tau_des, atol=1e-6)
+    np.testing.assert_allclose(P @ result.tau_res, 0.0, atol=1e-6)
+    rotor = propeller_residual(result.tau_res, R, params)
+    np.testing.assert_allclose(rotor.thrusts, limits.T_base / 3, atol=1e-6)
+
+
+def _disk_optimum(f_cz, tau_des, r_c, R, J, mu, tau_max, starts):
+    """Exact friction disk, eq:stance_force_qp, by scipy SLSQP.
+
+    Posed in the unit disk, f_xy = mu f_cz y, with the objective and the
+    torque rows normalized, so SLSQP's absolute tolerances mean the same at
+    every vertical force.
+    """
+    A, b, G, h, _ = qp_terms(f_cz, tau_des, r_c, R, J)
+    radius = mu * f_cz
+    scale = (radius * np.linalg.norm(A) + np.linalg.norm(b)) ** 2
+
+    def objective(y):
+        r = A @ (radius * y) + b
+        return r @ r / scale, 2 * radius * (A.T @ r) / scale
+
+    constraints = [
+        {"type": "ineq", "fun": lambda y: 1.0 - y @ y, "jac": lambda y: -2 * y},
+        {"type": "ineq", "fun": lambda y: (tau_max - (G @ (radius * y) + h)) / tau_max, "jac": lambda y: -radius * G / tau_max},
+        {"type": "ineq", "fun": lambda y: (tau_max + (G @ (radius * y) + h)) / tau_max, "jac": lambda y: radius * G / tau_max},
+    ]
+    best = None
+    for x0 in starts:
+        res = minimize(objective, x0 / radius, jac=True, constraints=constraints, method="SLSQP", options={"ftol": 1e-15, "maxiter": 1000})
+        x = radius * res.x
+        feasible = (np.linalg.norm(res.x) <= 1 + 1e-9) and np.max(np.abs(G @ x + h)) <= tau_max * (1 + 1e-9)
+        if feasible and (best is None or np.linalg.norm(A @ x + b) < np.linalg.norm(A @ best + b)):
+            best = x
+    return best, A, b
+
+
+@PROPERTY
+@given(case=stance_case(max_force=400.0, zero_force=False))
+def test_stance_optimum_matches_scipy_on_exact_disk_within_polygon_error(params, case):
+    f_cz_des, tau_des, r_c, R, J = case
+    limits, sides = params.robot.limits, params.hfa.friction_polygon_sides
+    result = stance_leg_force(f_cz_des, tau_des, r_c, R, J, params)
+    assume(result.status == QPStatus.SOLVED)
+    f_cz = result.f_cz_cmd
+    x_disk, A, b = _disk_optimum(f_cz, tau_des, r_c, R, J, limits.mu, limits.tau_max, [np.zeros(2), result.f_c[:2]])
+    assert x_disk is not None
+    err_poly = np.linalg.norm(A @ result.f_c[:2] + b)  # ||(r_c x f_c)_rp - (tau_des)_rp|| of the polygon QP
+    err_disk = np.linalg.norm(A @ x_disk + b)
+    # The polygon is inside the disk: never better; and worse by at most the documented bound.
+    assert err_poly >= err_disk - 1e-6
+    bound = friction_polygon_moment_error_bound(sides, np.linalg.norm(A @ x_disk))
+    assert err_poly <= err_disk + bound + 1e-6
+    # Where the disk optimum lies inside the polygon's inscribed circle, both problems have the same optimum.
+    _, ratio = friction_polygon(sides)
+    if np.linalg.norm(x_disk) < ratio * limits.mu * f_cz - 1e-3:
+        np.testing.assert_allclose(result.f_c[:2], x_disk, atol=1e-4 * max(1.0, f_cz / 100))
+
+
+def test_polygon_error_bound_is_attained_in_the_worst_direction(params):
+    """Friction-limited demand pointing at a polygon edge midpoint loses exactly 1 - cos(pi/N) of the disk's moment."""
+    limits, sides = params.robot.limits, params.hfa.friction_polygon_sides
+    normals, ratio = friction_polygon(sides)
+    assert ratio == pytest.approx(math.cos(math.pi / sides), rel=1e-15)
+    # Upright, vertical leg, a small vertical force (torque rows far away) and a huge demand along edge normal 0.
+    R = np.eye(3)
+    q = _LEG.ik([0, 0, -0.44])
+    J = _LEG.jacobian(q)
+    r_c = np.array([0.0, 0.0, -0.44])
+    f_cz = 50.0
+    direction = np.array([normals[0, 0], normals[0, 1], 0.0])
+    tau_des = np.cross(r_c, 10 * limits.mu * f_cz * direction)  # needs ten times the friction limit
+    result = stance_leg_force(f_cz, tau_des, r_c, R, J, params)
+    assert result.friction_bound_active
+    np.testing.assert_allclose(result.f_c[:2], ratio * limits.mu * f_cz * direction[:2], atol=1e-6)
+    A, b, *_ = qp_terms(f_cz, tau_des, r_c, R, J)
+    x_disk = limits.mu * f_cz * direction[:2]
+    loss = np.linalg.norm(A @ result.f_c[:2] + b) - np.linalg.norm(A @ x_disk + b)
+    bound = friction_polygon_moment_error_bound(sides, np.linalg.norm(A @ x_disk))
+    assert loss == pytest.approx(bound, rel=1e-6)
+
+
+def test_torque_infeasible_vertical_force_is_scaled_without_qp(params):
+    R = rpy_to_R([0.2, -0.1, 0.4])
+    p_foot = np.array([0.08, -0.05, -0.40])
+    J = _LEG.jacobian(_LEG.ik(p_foot))
+    r_c = R @ p_foot
+    tau_max = params.robot.limits.tau_max
+    f_cz_max = tau_max / np.max(np.abs((J.T @ R.T)[:, 2]))
+    result = stance_leg_force(3 * f_cz_max, R @ [10.0, -5.0, 0.0], r_c, R, J, params)
+    assert result.f_cz_scaled and result.status == QPStatus.SKIPPED and result.iterations == 0
+    np.testing.assert_allclose(result.f_c, [0, 0, f_cz_max], rtol=1e-14, atol=0)
+    assert np.max(np.abs(result.tau_m)) == pytest.approx(tau_max, rel=1e-14) and result.torque_bound_active
+    # Just below the limit the QP runs.
+    below = stance_leg_force(0.999 * f_cz_max, R @ [10.0, -5.0, 0.0], r_c, R, J, params)
+    assert not below.f_cz_scaled and below.status == QPStatus.SOLVED
+
+
+def test_zero_vertical_force_gives_zero_contact_force(params):
+    R = np.eye(3)
+    J = _LEG.jacobian(_LEG.ik([0, 0, -0.45]))
+    tau_des = np.array([3.0, -2.0, 0.0])
+    result = stance_leg_force(0.0, tau_des, [0, 0, -0.45], R, J, params)
+    assert result.status == QPStatus.SKIPPED and np.all(result.f_c == 0) and not result.friction_bound_active
+    np.testing.assert_allclose(result.tau_res, tau_des, atol=0)
+
+
+def test_solver_failure_falls_back_to_zero_horizontal_force(params):
+    """A real ProxSuite run stopped after one iteration: the documented fallback, f_xy = 0."""
+    R = rpy_to_R([0.1, 0.1, 0.0])
+    p_foot = np.array([0.05, 0.02, -0.42])
+    J = _LEG.jacobian(_LEG.ik(p_foot))
+    args = (150.0, R @ [25.0, -20.0, 0.0], R @ p_foot, R, J)
+    good = StanceAllocator(params).solve(*args)
+    assert good.status == QPStatus.SOLVED and good.iterations > 1 and np.linalg.norm(good.f_c[:2]) > 1
+    failed = StanceAllocator(params, max_iter=1).solve(*args)
+    assert failed.status == QPStatus.FAILED and failed.fallback and failed.solver_status == "PROXQP_MAX_ITER_REACHED"
+    np.testing.assert_allclose(failed.f_c, [0.0, 0.0, 150.0], atol=0)
+    np.testing.assert_allclose(failed.tau_m, leg_torques(failed.f_c, R, J), atol=1e-12)
+    rotor_failed = PropellerAllocator(params, max_iter=1).solve(R @ [-30.0, 12.0, 0.0], R)
+    assert rotor_failed.status == QPStatus.FAILED and rotor_failed.fallback
+    np.testing.assert_allclose(rotor_failed.thrusts, params.robot.limits.T_base / 3, atol=0)
+
+
+def test_warm_started_allocator_matches_fresh_solver(params):
+    allocator = StanceAllocator(params)
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        R = rpy_to_R(rng.uniform(-0.3, 0.3, 3))
+        p_foot = np.array([*rng.uniform(-0.05, 0.05, 2), -rng.uniform(0.38, 0.46)])
+        J = _LEG.jacobian(_LEG.ik(p_foot))
+        args = (rng.uniform(50, 300), R @ [*rng.uniform(-30, 30, 2), 0.0], R @ p_foot, R, J)
+        np.testing.assert_allclose(allocator.solve(*args).f_c, stance_leg_force(*args, params).f_c, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- #
+# Propeller residual QP
+# --------------------------------------------------------------------------- #
+
+
+@st.composite
+def residual_case(draw, max_moment=40.0):
+    R = rpy_to_R([draw(st.floats(-0.6, 0.6)), draw(st.floats(-0.6, 0.6)), draw(st.floats(-math.pi, math.pi))])
+    tau = np.array([draw(st.floats(-max_moment, max_moment)) for _ in range(3)])
+    return tau, R
+
+
+def _propeller_scipy(tau_res, R, params, rotors, start):
+    limits = params.robot.limits
+    M = rotors.moment_map_body[:2, :]
+    target = (R.T @ tau_res)[:2]
+    lam = params.hfa.residual_regularization
+    T3 = limits.T_base / 3
+
+    def objective(dt):
+        r = M @ dt - target
+        return r @ r + lam * dt @ dt, 2 * M.T @ r + 2 * lam * dt
+
+    res = minimize(
+        objective,
+        start,
+        jac=True,
+        method="SLSQP",
+        bounds=[(-T3, limits.t_max - T3)] * 3,
+        constraints=[{"type": "ineq", "fun": lambda dt: limits.T_max - limits.T_base - dt.sum(), "jac": lambda dt: -np.ones(3)}],
+        options={"ftol": 1e-16, "maxiter": 500},
+    )
+    return res.x, objective(res.x)[0]
+
+
+@PROPERTY
+@given(case=residual_case())
+def test_propeller_thrusts_within_bounds_and_optimal(params, rotors, case):
+    tau_res, R = case
+    limits = params.robot.limits
+    result = propeller_residual(tau_res, R, params)
+    assert result.status == QPStatus.SOLVED
+    t = result.thrusts
+    assert np.all(t >= 0) and np.all(t <= limits.t_max) and t.sum() <= limits.T_max + ROUND_OFF
+    np.testing.assert_allclose(t, limits.T_base / 3 + result.delta_t, atol=1e-12)
+    np.testing.assert_allclose(result.tau_rotor, rotors.moment_map(R) @ t, atol=1e-12)
+    # Same optimum as an independent solver (the regularized objective is strictly convex).
+    M = rotors.moment_map_body[:2, :]
+    target = (R.T @ tau_res)[:2]
+    lam = params.hfa.residual_regularization
+    ours = np.sum((M @ result.delta_t - target) ** 2) + lam * result.delta_t @ result.delta_t
+    _, theirs = _propeller_scipy(tau_res, R, params, rotors, result.delta_t)
+    _, theirs_cold = _propeller_scipy(tau_res, R, params, rotors, np.zeros(3))
+    assert ours <= min(theirs, theirs_cold) + 1e-7 * max(1.0, ours)
+
+
+@PROPERTY
+@given(case=residual_case(max_moment=0.05))
+def test_small_residual_is_realized_without_collective_change(params, rotors, case):
+    """Inside the thrust bounds the rotors realize (tau_res)_rp, and the regularization keeps sum(dt) = 0."""
+    tau_res, R = case
+    limits = params.robot.limits
+    result = propeller_residual(tau_res, R, params)
+    assert not result.thrust_bound_active
+    P = R[:, :2].T
+    lam = params.hfa.residual_regularization
+    sigma_min = np.linalg.svd(rotors.moment_map_body[:2, :], compute_uv=False)[-1]
+    np.testing.assert_allclose(P @ result.tau_rotor, P @ tau_res, rtol=0, atol=2 * lam / sigma_min**2 * np.linalg.norm(P @ tau_res) + 1e-9)
+    assert abs(result.delta_t.sum()) <= 1e-9
+    assert result.thrusts.sum() == pytest.approx(limits.T_base, abs=1e-9)
+
+
+def test_zero_residual_keeps_baseline_thrust(params):
+    result = propeller_residual(np.zeros(3), rpy_to_R([0.3, -0.2, 1.0]), params)
+    np.testing.assert_allclose(result.thrusts, params.robot.limits.T_base / 3, atol=1e-12)
+
+
+def test_flight_allocation_gives_all_to_rotors(params):
+    R = rpy_to_R([0.1, -0.2, 0.3])
+    tau_des = R @ np.array([1.5, -0.7, 0.0])
+    flight = flight_allocation(tau_des, R, params)
+    np.testing.assert_array_equal(flight.f_c, 0.0)
+    np.testing.assert_array_equal(flight.tau_leg_alloc, 0.0)
+    np.testing.assert_array_equal(flight.tau_res, tau_des)
+    np.testing.assert_allclose(flight.propeller.thrusts, propeller_residual(tau_des, R, params).thrusts, atol=1e-9)
+    P = R[:, :2].T
+    # 1.7 N m is within reach of the rotors: it is realized (up to the regularization bias).
+    np.testing.assert_allclose(P @ flight.propeller.tau_rotor, P @ tau_des, atol=1e-3)
+
+
+# --------------------------------------------------------------------------- #
+# Functions and input checks
+# --------------------------------------------------------------------------- #
+
+
+def test_functions_are_named_dense_sx(params):
+    functions = build_functions(params)
+    assert set(functions) == {"hfa_stance_qp_data", "hfa_stance_force_output", "hfa_propeller_qp_data", "hfa_propeller_output"}
+    for name, fn in functions.items():
+        assert fn.name() == name and fn.is_a("SXFunction")
+        assert all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out()))
+    assert functions["hfa_stance_qp_data"].name_in() == ["f_cz_des", "tau_des", "r_c", "R", "J"]
+    assert functions["hfa_stance_qp_data"].name_out()[:5] == ["H", "g", "C", "l", "u"]
+    sides = params.hfa.friction_polygon_sides
+    assert functions["hfa_stance_qp_data"].size_out("C") == (sides + 3, 2)
+
+
+def test_bad_input_raises(params):
+    J = _LEG.jacobian(_LEG.ik([0, 0, -0.45]))
+    with pytest.raises(ValueError, match="f_cz_des"):
+        stance_leg_force(-1.0, np.zeros(3), [0, 0, -0.45], np.eye(3), J, params)
+    with pytest.raises(ValueError, match="tau_des"):
+        stance_leg_force(100.0, [0, np.nan, 0], [0, 0, -0.45], np.eye(3), J, params)
+    with pytest.raises(ValueError, match="J must have shape"):
+        stance_leg_force(100.0, np.zeros(3), [0, 0, -0.45], np.eye(3), J[:2], params)
+    with pytest.raises(TypeError, match="params"):
+        stance_leg_force(100.0, np.zeros(3), [0, 0, -0.45], np.eye(3), J, {"mu": 0.4})
+    with pytest.raises(ValueError, match="tau_res"):
+        propeller_residual([1.0, 2.0], np.eye(3), params)
+    with pytest.raises(ValueError, match="sides"):
+        friction_polygon(2)
