@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hopopt.hfa.planner import HFAPlanner
 from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.params import Params
 
@@ -35,6 +36,7 @@ class StanceRow:
     hip_angles_deg: tuple[float, float, float]
     jacobian_condition: float
     vertical_force_capacity_N: float
+    vertical_law_at_rest_N: float  # eq:push_impedance_energy at p_z = l, p_z_dot = 0 (bottom of stance)
 
 
 @dataclass
@@ -59,17 +61,19 @@ class LegReport:
             f"reachable leg length straight down: [{self.leg_length_range_vertical_m[0]:.4f}, "
             f"{self.leg_length_range_vertical_m[1]:.4f}] m",
             "",
-            f"{'l (m)':>8} {'q1 q2 q3 (deg)':>22} {'cond(J)':>9} {'F_z max (N)':>12}",
+            f"{'l (m)':>8} {'q1 q2 q3 (deg)':>22} {'cond(J)':>9} {'F_z max (N)':>12} {'law at rest (N)':>16}",
         ]
         for r in self.stance:
             q = " ".join(f"{x:6.2f}" for x in r.hip_angles_deg)
-            lines.append(f"{r.leg_length_m:8.4f} {q:>22} {r.jacobian_condition:9.2f} {r.vertical_force_capacity_N:12.1f}")
+            lines.append(f"{r.leg_length_m:8.4f} {q:>22} {r.jacobian_condition:9.2f} {r.vertical_force_capacity_N:12.1f} {r.vertical_law_at_rest_N:16.1f}")
         margin = self.min_force_capacity_N / self.touchdown_force_demand_N
         lines += [
             "",
             f"vertical law at touchdown (eq:push_impedance_energy, falling from h_des): "
             f"{self.touchdown_force_demand_N:.1f} N; smallest capacity over stance "
             f"{self.min_force_capacity_N:.1f} N ({margin:.2f}x)",
+            "'law at rest' is the vertical law at the bottom of stance (p_z = l, zero velocity); where it",
+            "exceeds F_z max the allocator must scale f_cz_des down (eq:stance_force_qp torque bound)",
             "Raibert reach: largest horizontal foot offset on the |p_foot| = l0 sphere",
         ]
         for k, v in self.raibert_reach_m.items():
@@ -104,18 +108,17 @@ def _raibert_reach(leg: Leg3RSR, azimuth: float) -> float:
     return lo
 
 
-def touchdown_force_demand(params: Params) -> float:
+def touchdown_force_demand(planner: HFAPlanner, params: Params) -> float:
     """f_cz_des of `eq:push_impedance_energy` at the touchdown detection after a fall from h_des."""
-    from hopopt.hfa.planner import vertical_force
-
     p_z = params.robot.l0 - params.hfa.delta_td
     v_z = -math.sqrt(2 * params.robot.gravity * (params.hfa.h_des - p_z))
-    return float(vertical_force(p_z, v_z, params.hfa.h_des, params))
+    return planner.vertical_force(p_z, v_z).f_cz_des
 
 
 def leg_report(params: Params, out_dir: str | Path) -> LegReport:
     """Compute the leg report and write its figure and JSON into `out_dir`."""
     leg = Leg3RSR(params)
+    planner = HFAPlanner(params)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -129,6 +132,7 @@ def leg_report(params: Params, out_dir: str | Path) -> LegReport:
                 hip_angles_deg=tuple(float(x) for x in np.degrees(q)),
                 jacobian_condition=float(np.linalg.cond(leg.jacobian(q))),
                 vertical_force_capacity_N=leg.vertical_force_capacity([0, 0, -length]),
+                vertical_law_at_rest_N=planner.vertical_force(length, 0.0).f_cz_des,
             )
         )
 
@@ -159,7 +163,7 @@ def leg_report(params: Params, out_dir: str | Path) -> LegReport:
     report = LegReport(
         leg_length_range_vertical_m=l_range,
         stance=stance,
-        touchdown_force_demand_N=touchdown_force_demand(params),
+        touchdown_force_demand_N=touchdown_force_demand(planner, params),
         raibert_reach_m=reach,
         raibert_offset_examples_m=examples,
         workspace_slices=slices,
@@ -196,6 +200,7 @@ def _plot(report: LegReport, params: Params, out: Path) -> Path:
     l = [r.leg_length_m for r in report.stance]
     ax = axes[0, 1]
     ax.plot(l, [r.vertical_force_capacity_N for r in report.stance], "o-", label="capacity within tau_max")
+    ax.plot(l, [r.vertical_law_at_rest_N for r in report.stance], "s-", color="tab:orange", label="vertical law at rest (p_z = l)")
     ax.axhline(report.touchdown_force_demand_N, color="r", ls="--", label="vertical law at touchdown")
     ax.axvline(params.robot.l0, color="k", ls=":", label="l0")
     ax.set(xlabel="leg length l (m)", ylabel="vertical force (N)", title="Vertical force capacity over stance")
