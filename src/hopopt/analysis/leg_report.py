@@ -1,4 +1,4 @@
-"""3-RSR leg report: workspace, Jacobian conditioning, vertical force capacity, Raibert reach.
+"""3-RSR leg report: workspace, Jacobian conditioning, force capacity, Raibert reach, centroidal inertia.
 
 `leg_report(params, out_dir)` computes everything from `Leg3RSR` (nothing is
 assumed), writes `leg_report.png`, `leg_report.pdf` and `leg_report.json` into
@@ -19,6 +19,7 @@ import numpy as np
 
 from hopopt.hfa.planner import HFAPlanner
 from hopopt.models.leg3rsr import Leg3RSR
+from hopopt.models.multibody import MultibodyRobot
 from hopopt.params import Params
 
 # Azimuths at which the workspace is sliced: toward chain 1 (90 deg), away from
@@ -49,6 +50,7 @@ class LegReport:
     raibert_reach_m: dict[str, float]  # max horizontal offset on the |p| = l0 sphere, per azimuth
     raibert_offset_examples_m: dict[str, float]
     workspace_slices: dict[str, dict[str, list[float]]] = field(repr=False)
+    centroidal_inertia: dict[str, list[float]] = field(default_factory=dict)  # from the multibody model
     figure_path: str = ""
 
     @property
@@ -78,6 +80,14 @@ class LegReport:
         ]
         for k, v in self.raibert_reach_m.items():
             lines.append(f"  azimuth {k:>6}: {v:.4f} m")
+        ci = self.centroidal_inertia
+        lines += [
+            "Centroidal inertia of the multibody model (principal moments, kg m^2):",
+            f"  extended flight (foot at l0):      {np.array2string(np.array(ci['principal_flight']), precision=5)}",
+            f"  compressed stance ({1e3 * ci["compression_m"]:.1f} mm):  {np.array2string(np.array(ci['principal_stance']), precision=5)}",
+            f"  relative variation (%):            {np.array2string(100 * np.array(ci['relative_variation']), precision=2)}",
+            f"  CoM shift in B at stance (mm):     {np.array2string(1e3 * np.array(ci['com_offset_stance_m']), precision=2, suppress_small=True)}",
+        ]
         lines.append("Raibert offsets eq:s2s_raibert for example velocities (v, v_des):")
         for k, v in self.raibert_offset_examples_m.items():
             lines.append(f"  {k:>22}: {v:+.4f} m")
@@ -168,6 +178,14 @@ def leg_report(params: Params, out_dir: str | Path) -> LegReport:
         raibert_offset_examples_m=examples,
         workspace_slices=slices,
     )
+    inertia = MultibodyRobot(params).centroidal_inertia_report()
+    report.centroidal_inertia = {
+        "compression_m": float(inertia.compression),
+        "principal_flight": inertia.principal_flight.tolist(),
+        "principal_stance": inertia.principal_stance.tolist(),
+        "relative_variation": inertia.relative_variation.tolist(),
+        "com_offset_stance_m": inertia.com_offset_stance.tolist(),
+    }
     report.figure_path = str(_plot(report, params, out))
     _write_json_atomically(out / "leg_report.json", asdict(report))
     return report
