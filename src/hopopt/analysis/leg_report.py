@@ -84,7 +84,7 @@ class LegReport:
         lines += [
             "Centroidal inertia of the multibody model (principal moments, kg m^2):",
             f"  extended flight (foot at l0):      {np.array2string(np.array(ci['principal_flight']), precision=5)}",
-            f"  compressed stance ({1e3 * ci["compression_m"]:.1f} mm):  {np.array2string(np.array(ci['principal_stance']), precision=5)}",
+            f"  compressed stance ({1e3 * ci['compression_m']:.1f} mm):  {np.array2string(np.array(ci['principal_stance']), precision=5)}",
             f"  relative variation (%):            {np.array2string(100 * np.array(ci['relative_variation']), precision=2)}",
             f"  CoM shift in B at stance (mm):     {np.array2string(1e3 * np.array(ci['com_offset_stance_m']), precision=2, suppress_small=True)}",
         ]
