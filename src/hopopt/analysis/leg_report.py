@@ -8,15 +8,13 @@ prints.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from hopopt.fileio import write_json_atomically
 from hopopt.hfa.planner import HFAPlanner
 from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.models.multibody import MultibodyRobot
@@ -187,15 +185,8 @@ def leg_report(params: Params, out_dir: str | Path) -> LegReport:
         "com_offset_stance_m": inertia.com_offset_stance.tolist(),
     }
     report.figure_path = str(_plot(report, params, out))
-    _write_json_atomically(out / "leg_report.json", asdict(report))
+    write_json_atomically(out / "leg_report.json", asdict(report))
     return report
-
-
-def _write_json_atomically(path: Path, payload: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-    os.replace(tmp, path)
 
 
 def _plot(report: LegReport, params: Params, out: Path) -> Path:
