@@ -12,11 +12,21 @@ Measured (wall clock, `time.perf_counter`):
 * `python_step_us`: one `HFAController.step()` call, as the simulator sees it;
 * `stance_qp_us`: ProxSuite update + solve of the stance QP, ticks where it ran;
 * `propeller_qp_us`: the same for the propeller QP;
-* `onboard_step_us`: the generated C/C++ step, null until it exists.
+* `onboard_step_us`: the generated C/C++ `hfa_step` (`hopopt.codegen`) on
+  the same trace, timed inside the library (steady_clock around the whole
+  step, as `step_time_us` reports it) while called through ctypes;
+* `onboard_replay_step_us` (extra): the same step timed by the standalone
+  C++ driver `hfa_replay` (a plain C++ loop over the recorded inputs, no
+  Python in between; 3 passes);
+* `onboard_call_us` (extra): one ctypes `hfa_step` call as Python sees it;
+* `onboard_stance_qp_us`, `onboard_propeller_qp_us` (extra): update + solve
+  of each QP inside the onboard step, ticks where it ran.
 
-Each as `median` and `p99` (us). Usage:
+Each as `median` and `p99` (us). The onboard library is built on first use
+(about 30 s) into `--build-dir`, or the per-user cache of
+`hopopt.codegen.OnboardHFAController`. Usage:
 
-    python benchmarks/hfa_step.py [--duration 20] [--json results.json]
+    python benchmarks/hfa_step.py [--duration 20] [--json results.json] [--build-dir DIR] [--no-onboard]
 """
 
 from __future__ import annotations
@@ -26,12 +36,16 @@ import json
 import math
 import os
 import platform
+import subprocess
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from hopopt import params as hopopt_params
+from hopopt.codegen import OnboardHFA, OnboardHFAController
+from hopopt.codegen.onboard import inputs_record, write_inputs_file
 from hopopt.hfa import HFAController, Phase, QPStatus
 from hopopt.interface import Command, StateEstimate
 from hopopt.models.leg3rsr import Leg3RSR
@@ -80,7 +94,52 @@ def stats(samples) -> dict:
     return {"median": float(np.median(samples)), "p99": float(np.percentile(samples, 99)), "n": int(samples.size)}
 
 
-def run(duration: float, warmup: float) -> dict:
+def _replay_stats(replay: Path, records, repeat: int = 3) -> dict:
+    """Median / p99 of hfa_step measured by the standalone C++ driver over `records`."""
+    with tempfile.TemporaryDirectory(prefix="hfa_bench_") as tmp:
+        source = Path(tmp) / "inputs.bin"
+        write_inputs_file(source, records)
+        result = subprocess.run([str(replay), str(source), "-", "--repeat", str(repeat)], capture_output=True, text=True, check=True)
+    values = dict(item.split("=") for item in result.stdout.split())
+    if int(values["step_allocations"]) != 0:
+        raise RuntimeError(f"hfa_replay counted heap allocations during steps: {result.stdout}")
+    return {"median": float(values["median_us"]), "p99": float(values["p99_us"]), "n": int(values["steps"])}
+
+
+def run_onboard(params, trace, command, n_warm: int, build_dir) -> dict:
+    """Time the built hfa_step on the same trace (see the module docstring)."""
+    controller = OnboardHFAController(params, build_dir=build_dir)  # builds on first use
+    onboard = OnboardHFA(controller.library_path)
+    records = [inputs_record(t, estimate, command) for t, estimate in trace]
+    inside_us, call_us, stance_us, propeller_us = [], [], [], []
+    ran = (int(QPStatus.SOLVED), int(QPStatus.FAILED))
+    for k, record in enumerate(records):
+        start = time.perf_counter()
+        _, out = onboard.step(record)
+        elapsed = (time.perf_counter() - start) * 1e6
+        if k >= n_warm:
+            inside_us.append(out.step_time_us)
+            call_us.append(elapsed)
+            if out.stance_qp_status in ran:
+                stance_us.append(out.stance_qp_time_us)
+            if out.propeller_qp_status in ran:
+                propeller_us.append(out.propeller_qp_time_us)
+    replay = controller.library_path.parent / "hfa_replay"
+    replay_stats = _replay_stats(replay, records[n_warm:]) if replay.is_file() else {"median": None, "p99": None, "n": 0}
+    memory = onboard.memory_stats()
+    return {
+        "onboard_step_us": stats(inside_us),
+        "onboard_replay_step_us": replay_stats,
+        "onboard_call_us": stats(call_us),
+        "onboard_stance_qp_us": stats(stance_us),
+        "onboard_propeller_qp_us": stats(propeller_us),
+        "library": str(controller.library_path),
+        "arena_high_water_bytes": int(memory.arena_high_water_bytes),
+        "heap_fallbacks": int(memory.heap_fallbacks),
+    }
+
+
+def run(duration: float, warmup: float, onboard: bool = True, build_dir=None) -> dict:
     params = hopopt_params.load()
     leg = Leg3RSR(params)
     controller = HFAController(params)
@@ -105,13 +164,18 @@ def run(duration: float, warmup: float) -> dict:
         if d["propeller_qp_status"] in (QPStatus.SOLVED, QPStatus.FAILED):
             propeller_qp_us.append(d["propeller_qp_time_us"])
     stance_statuses = np.array(stance_statuses)
+    onboard_results = run_onboard(params, trace, command, n_warm, build_dir) if onboard else {}
     return {
         "python_step_us": stats(step_us),
         "python_step_stance_us": stats(stance_step_us),
         "python_step_flight_us": stats(flight_step_us),
         "stance_qp_us": stats(stance_qp_us),
         "propeller_qp_us": stats(propeller_qp_us),
-        "onboard_step_us": None,
+        "onboard_step_us": onboard_results.get("onboard_step_us"),
+        "onboard_replay_step_us": onboard_results.get("onboard_replay_step_us"),
+        "onboard_call_us": onboard_results.get("onboard_call_us"),
+        "onboard_stance_qp_us": onboard_results.get("onboard_stance_qp_us"),
+        "onboard_propeller_qp_us": onboard_results.get("onboard_propeller_qp_us"),
         "meta": {
             "ticks": len(step_us),
             "stance_ticks": int(stance_statuses.size),
@@ -121,6 +185,11 @@ def run(duration: float, warmup: float) -> dict:
             "cpu_count": os.cpu_count(),
             "python": platform.python_version(),
             "target_python_step_median_us": 250.0,
+            "target_onboard_step_median_us": 30.0,
+            "target_onboard_step_p99_us": 80.0,
+            "onboard_library": onboard_results.get("library"),
+            "onboard_arena_high_water_bytes": onboard_results.get("arena_high_water_bytes"),
+            "onboard_heap_fallbacks": onboard_results.get("heap_fallbacks"),
             "control_period_us": 1e6 / params.hfa.rate_hz,
         },
     }
@@ -131,10 +200,12 @@ def main(argv=None) -> int:
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of scripted hopping timed (default 20)")
     parser.add_argument("--warmup", type=float, default=1.0, help="seconds run before timing starts (default 1)")
     parser.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the results as JSON")
+    parser.add_argument("--build-dir", type=Path, default=None, metavar="DIR", help="onboard build folder (default: the per-user cache)")
+    parser.add_argument("--no-onboard", action="store_true", help="skip the onboard step (no compiler needed)")
     args = parser.parse_args(argv)
     if not (args.duration > 0 and args.warmup >= 0):
         parser.error("--duration must be positive and --warmup non-negative")
-    results = run(args.duration, args.warmup)
+    results = run(args.duration, args.warmup, onboard=not args.no_onboard, build_dir=args.build_dir)
     rows = [
         ("python step (all ticks)", results["python_step_us"]),
         ("python step (stance)", results["python_step_stance_us"]),
@@ -147,11 +218,26 @@ def main(argv=None) -> int:
         median = "-" if row["median"] is None else f"{row['median']:.1f}"
         p99 = "-" if row["p99"] is None else f"{row['p99']:.1f}"
         print(f"{name:<28}{median:>12}{p99:>12}{row['n']:>8}")
-    print(f"{'onboard step':<28}{'n/a':>12}{'n/a':>12}{'-':>8}")
+    onboard_rows = [
+        ("onboard step (in library)", results["onboard_step_us"]),
+        ("onboard step (C++ driver)", results["onboard_replay_step_us"]),
+        ("onboard ctypes call", results["onboard_call_us"]),
+        ("onboard stance QP", results["onboard_stance_qp_us"]),
+        ("onboard propeller QP", results["onboard_propeller_qp_us"]),
+    ]
+    for name, row in onboard_rows:
+        if row is None or row["median"] is None:
+            print(f"{name:<28}{'n/a':>12}{'n/a':>12}{'-':>8}")
+        else:
+            print(f"{name:<28}{row['median']:>12.1f}{row['p99']:>12.1f}{row['n']:>8}")
     meta = results["meta"]
     print(f"stance ticks with a solved QP: {meta['stance_qp_solved_fraction']:.2f}; {meta['cpu_count']} CPUs, {meta['machine']}, Python {meta['python']}")
     if args.json is not None:
-        public = {key: results[key] for key in ("python_step_us", "stance_qp_us", "propeller_qp_us", "onboard_step_us")}
+        keys = (
+            "python_step_us", "stance_qp_us", "propeller_qp_us", "onboard_step_us",
+            "onboard_replay_step_us", "onboard_call_us", "onboard_stance_qp_us", "onboard_propeller_qp_us",
+        )
+        public = {key: results[key] for key in keys}
         public = {k: (None if v is None else {"median": v["median"], "p99": v["p99"]}) for k, v in public.items()}
         public["meta"] = meta
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,199 @@
+"""C export of the HFA numeric core: the 10 CasADi Functions, the constants, and the C++ runtime sources.
+
+`export_onboard(params, out_dir)` writes into `out_dir`:
+
+* `hfa_generated.c`, `hfa_generated.h`: `ca.CodeGenerator` C code of every
+  Function an `HFAController` step evaluates (`FUNCTION_NAMES`, from
+  `HFAController(params).functions`), parameters baked in as constants;
+* `hfa_config.h`: the constants the glue needs outside the Functions
+  (tau_max for the flight torque flag, T_base / 3, the default h_des, the
+  nominal held foot target and its IK, the stance QP row count, the default
+  solver settings `EPS_ABS` / `MAX_ITER` of `hopopt.hfa.allocation`, the
+  fingerprint), each float written with `repr` (shortest round trip, so the C
+  double is the Python double);
+* the runtime sources `hfa_runtime.hpp`, `hfa_runtime.cpp`, `hfa_arena.h`,
+  `hfa_arena.cpp`, `hfa_replay.cpp`
+  (copied from the package's `codegen/runtime/`);
+* `hfa_manifest.json`: fingerprint, Function names, versions.
+
+The fingerprint is the SHA-256 of the generated code, the constants and the
+runtime sources: the library built from a folder reports it
+(`hfa_fingerprint()`), and `OnboardHFAController` refuses a library whose
+fingerprint is not the one its own parameters produce.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tempfile
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from hopopt.hfa.allocation import EPS_ABS, MAX_ITER
+from hopopt.hfa.controller import HFAController
+from hopopt.models.leg3rsr import Leg3RSR
+from hopopt.params import Params
+
+__all__ = [
+    "FUNCTION_NAMES",
+    "GENERATED_NAME",
+    "RUNTIME_SOURCES",
+    "ExportResult",
+    "RenderedSources",
+    "render_sources",
+    "export_onboard",
+    "fingerprint",
+]
+
+# Every Function the Python step evaluates (HFAController docstring, "Onboard twin").
+FUNCTION_NAMES: tuple[str, ...] = (
+    "hfa_phase_transition",
+    "hfa_leg_state",
+    "hfa_vertical_force",
+    "hfa_attitude_moment",
+    "hfa_foot_target",
+    "hfa_flight_joint_pd",
+    "hfa_stance_qp_data",
+    "hfa_stance_force_output",
+    "hfa_propeller_qp_data",
+    "hfa_propeller_output",
+)
+
+GENERATED_NAME = "hfa_generated"
+RUNTIME_SOURCES: tuple[str, ...] = ("hfa_runtime.hpp", "hfa_runtime.cpp", "hfa_arena.h", "hfa_arena.cpp", "hfa_replay.cpp")
+CONFIG_NAME = "hfa_config.h"
+MANIFEST_NAME = "hfa_manifest.json"
+
+
+@dataclass(frozen=True)
+class RenderedSources:
+    """Every exported file's text by file name, and the fingerprint over them."""
+
+    files: dict[str, str]
+    fingerprint: str
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What `export_onboard` wrote: the folder, the files (in write order), the Functions and the fingerprint."""
+
+    out_dir: Path
+    files: tuple[Path, ...]
+    functions: tuple[str, ...]
+    fingerprint: str
+
+
+def _check_params(params) -> Params:
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be hopopt.params.Params, as returned by hopopt.params.load() (got {type(params).__name__})")
+    return params
+
+
+def _c_double(value: float) -> str:
+    value = float(value)
+    if not np.isfinite(value):
+        raise ValueError(f"cannot write the non-finite constant {value!r} to C")
+    text = repr(value)
+    # repr is the shortest string that round-trips; make it a C double literal.
+    return text if any(c in text for c in ".eE") else text + ".0"
+
+
+def _c_array(values) -> str:
+    return "{" + ", ".join(_c_double(v) for v in np.asarray(values, dtype=float).ravel()) + "}"
+
+
+def _config_body(params: Params) -> str:
+    limits = params.robot.limits
+    l0 = params.robot.l0
+    p_foot_nominal = np.array([0.0, 0.0, -l0])
+    # The Python controller's held target before the first flight: (0, 0, -l0) and its IK.
+    q_nominal = Leg3RSR(params).ik(p_foot_nominal)
+    lines = [
+        "/* Constants of one parameter set for the onboard HFA runtime; written by hopopt.codegen.export. */",
+        "#ifndef HOPOPT_HFA_CONFIG_H",
+        "#define HOPOPT_HFA_CONFIG_H",
+        f"/* parameter file: {Path(params.source_path).name} */",
+        f"#define HFA_RATE_HZ {_c_double(params.hfa.rate_hz)}",
+        f"#define HFA_TAU_MAX {_c_double(limits.tau_max)}  /* N m, flight torque-bound flag */",
+        f"#define HFA_T_BASE_PER_ROTOR {_c_double(limits.T_base / 3.0)}  /* N, safe thrust per rotor */",
+        f"#define HFA_H_DES_DEFAULT {_c_double(params.hfa.h_des)}  /* m, Command(h_des=None) */",
+        f"#define HFA_STANCE_N_IN {int(params.hfa.friction_polygon_sides) + 3}  /* polygon rows + 3 torque rows */",
+        f"#define HFA_EPS_ABS_DEFAULT {_c_double(EPS_ABS)}",
+        f"#define HFA_MAX_ITER_DEFAULT {int(MAX_ITER)}",
+        f"#define HFA_P_FOOT_NOMINAL {_c_array(p_foot_nominal)}  /* m, body */",
+        f"#define HFA_Q_NOMINAL {_c_array(q_nominal)}  /* rad, IK of HFA_P_FOOT_NOMINAL */",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _runtime_text(name: str) -> str:
+    return (resources.files("hopopt.codegen") / "runtime" / name).read_text(encoding="utf-8")
+
+
+def render_sources(params: Params) -> RenderedSources:
+    """All exported files as text (nothing written to `out_dir`), with the fingerprint."""
+    params = _check_params(params)
+    functions = HFAController(params).functions
+    missing = [name for name in FUNCTION_NAMES if name not in functions]
+    extra = sorted(set(functions) - set(FUNCTION_NAMES))
+    if missing or extra:
+        # The runtime's glue calls exactly these; a change in hfa/ must be mirrored in the runtime.
+        raise ValueError(f"HFAController Functions changed: missing {missing}, unknown {extra}; update hopopt.codegen")
+    generator = ca.CodeGenerator(f"{GENERATED_NAME}.c", {"with_header": True})
+    for name in FUNCTION_NAMES:
+        generator.add(functions[name])
+    with tempfile.TemporaryDirectory(prefix="hopopt_codegen_") as tmp:
+        generator.generate(tmp + "/")
+        generated_c = (Path(tmp) / f"{GENERATED_NAME}.c").read_text(encoding="utf-8")
+        generated_h = (Path(tmp) / f"{GENERATED_NAME}.h").read_text(encoding="utf-8")
+    body = _config_body(params)
+    runtime = {name: _runtime_text(name) for name in RUNTIME_SOURCES}
+    digest = hashlib.sha256()
+    for text in (generated_c, generated_h, body, *runtime.values()):
+        digest.update(text.encode("utf-8"))
+        digest.update(b"\0")
+    fingerprint_hex = digest.hexdigest()
+    config = body.replace(
+        "#define HOPOPT_HFA_CONFIG_H\n",
+        f'#define HOPOPT_HFA_CONFIG_H\n#define HFA_FINGERPRINT "{fingerprint_hex}"\n',
+        1,
+    ) + "#endif /* HOPOPT_HFA_CONFIG_H */\n"
+    files = {f"{GENERATED_NAME}.c": generated_c, f"{GENERATED_NAME}.h": generated_h, CONFIG_NAME: config, **runtime}
+    return RenderedSources(files=files, fingerprint=fingerprint_hex)
+
+
+def fingerprint(params: Params) -> str:
+    """Fingerprint of the sources `export_onboard(params, ...)` would write (nothing written)."""
+    return render_sources(params).fingerprint
+
+
+def export_onboard(params: Params, out_dir) -> ExportResult:
+    """Write the generated C, the constants and the runtime sources for `params` into `out_dir` (created if needed)."""
+    params = _check_params(params)
+    if not isinstance(out_dir, (str, Path)):
+        raise TypeError(f"out_dir must be a path (got {type(out_dir).__name__})")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out_dir {str(out)!r} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    rendered = render_sources(params)
+    written = []
+    for name, text in rendered.files.items():
+        path = out / name
+        path.write_text(text, encoding="utf-8")
+        written.append(path)
+    manifest = {
+        "fingerprint": rendered.fingerprint,
+        "functions": list(FUNCTION_NAMES),
+        "parameter_file": str(params.source_path),
+        "casadi_version": ca.__version__,
+    }
+    manifest_path = out / MANIFEST_NAME
+    manifest_path.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+    written.append(manifest_path)
+    return ExportResult(out_dir=out, files=tuple(written), functions=FUNCTION_NAMES, fingerprint=rendered.fingerprint)
