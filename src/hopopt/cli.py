@@ -1,8 +1,8 @@
 """`hopopt` command-line entry point.
 
-Sub-commands wire the packages together (the CLI and the studies are the only
-places that do): `params show|check`, `leg report`, and, as they land,
-`run`, `compare`, `codegen`.
+Sub-commands (the CLI, `hopopt.experiment` and the studies are the only places
+that wire controllers and the simulator together): `params show|check`,
+`leg report`, `run`, `codegen`, `compare`.
 """
 
 from __future__ import annotations
@@ -55,6 +55,38 @@ def _leg_report(args) -> int:
     return 0
 
 
+def _run(args) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from hopopt.experiment import RunRequest, run
+
+    request = RunRequest(
+        scenario=args.scenario,
+        controller=args.controller,
+        plant=args.plant,
+        sensing=args.sensing,
+        seed=args.seed,
+        duration=args.duration,
+        propellers_enabled=not args.no_propellers,
+    )
+    out = Path(args.out or f"runs/{Path(args.scenario).stem}_{args.controller}_{args.plant}")
+    outputs = run(request, load(args.config), out, progress=not args.no_progress)
+    s = outputs.summary_data
+    print(f"{s['scenario']}: {s['controller']} on the {s['plant']} plant, {s['sensing']} sensing, seed {s['seed']}")
+    fell = f"fell at {s['fall_time_s']:.3f} s" if s["fell"] else "did not fall"
+    print(f"  {s['duration_s']:.2f} s simulated, {s['hops']} hops, {fell}")
+    print(f"  roll {s['roll_range_deg'][0]:+.1f}..{s['roll_range_deg'][1]:+.1f} deg (std {s['roll_std_deg']:.1f}), "
+          f"pitch {s['pitch_range_deg'][0]:+.1f}..{s['pitch_range_deg'][1]:+.1f} deg (std {s['pitch_std_deg']:.1f})")
+    print(f"  peak compression {s['peak_compression_mm']:.1f} mm, realtime factor {s['realtime_factor']:.1f}x")
+    print(f"wrote {out}/ (log.npz, summary.json, params.json, figures)")
+    return 0
+
+
+def _codegen(args) -> int:
+    from hopopt.codegen import codegen_main
+
+    return codegen_main(args.out, build=not args.no_build, params=load(args.config))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hopopt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -74,6 +106,27 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", default="leg_report", help="output folder (default: ./leg_report)")
     report.add_argument("--config", default=None, help="parameter file (default: packaged)")
     report.set_defaults(func=_leg_report)
+
+    from hopopt.experiment import CONTROLLERS, PLANTS, SENSING
+
+    p_run = sub.add_parser("run", help="run a scenario closed loop and write log, summary and figures")
+    p_run.add_argument("scenario", help="packaged scenario (indoor, outdoor, push, slope) or a TOML path")
+    p_run.add_argument("--controller", default="hfa", choices=CONTROLLERS)
+    p_run.add_argument("--plant", default="srb", choices=PLANTS)
+    p_run.add_argument("--sensing", default=None, choices=SENSING, help="default: the scenario's preset")
+    p_run.add_argument("--seed", type=int, default=None, help="default: the scenario's seed")
+    p_run.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
+    p_run.add_argument("--out", default=None, help="output folder (default: runs/SCENARIO_CONTROLLER_PLANT)")
+    p_run.add_argument("--no-propellers", action="store_true", help="rotors at zero thrust, controller leg-only")
+    p_run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p_run.add_argument("--config", default=None, help="parameter file (default: packaged)")
+    p_run.set_defaults(func=_run)
+
+    p_gen = sub.add_parser("codegen", help="export the HFA to C/C++ for the robot and build it")
+    p_gen.add_argument("--out", default="hfa_onboard", help="output folder (default: ./hfa_onboard)")
+    p_gen.add_argument("--no-build", action="store_true", help="only write the sources and print the build commands")
+    p_gen.add_argument("--config", default=None, help="parameter file (default: packaged)")
+    p_gen.set_defaults(func=_codegen)
     return parser
 
 
@@ -81,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ParameterError as err:
+    except (ParameterError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
 

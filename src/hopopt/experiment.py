@@ -1,0 +1,107 @@
+"""Wiring of controllers, plants and scenarios: what `hopopt run`, `hopopt compare` and the studies share.
+
+This module and the studies are the only places that import both a controller
+package (`hopopt.hfa`, `hopopt.mpc`, `hopopt.codegen`) and the simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from hopopt.fileio import write_json_atomically
+from hopopt.interface import Controller
+from hopopt.params import Params
+
+CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "nmpc", "nmpc-rti")
+PLANTS = ("srb", "multibody")
+SENSING = ("ideal", "realistic")
+
+
+def make_controller(name: str, params: Params, propellers_enabled: bool = True) -> Controller:
+    """A fresh controller by name (see `CONTROLLERS`); each owns its own workspace."""
+    if name == "hfa":
+        from hopopt.hfa import HFAController
+
+        return HFAController(params, propellers_enabled=propellers_enabled)
+    if name == "hfa-onboard":
+        from hopopt.codegen.onboard import OnboardHFAController
+
+        return OnboardHFAController(params, propellers_enabled=propellers_enabled)
+    if name == "mpc":
+        from hopopt.mpc import ConvexMPCController, load_settings
+
+        return ConvexMPCController(params, load_settings(), propellers_enabled=propellers_enabled)
+    if name in ("nmpc", "nmpc-rti"):
+        from hopopt.mpc import NMPCController, load_settings
+
+        mode = "rti" if name == "nmpc-rti" else "full"
+        return NMPCController(params, load_settings(), mode=mode, propellers_enabled=propellers_enabled)
+    raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    """One closed-loop run: scenario name or path, controller, plant, sensing, seed, duration (s)."""
+
+    scenario: str
+    controller: str = "hfa"
+    plant: str = "srb"
+    sensing: str | None = None  # None: the scenario's preset
+    seed: int | None = None  # None: the scenario's seed
+    duration: float | None = None  # None: the scenario's duration
+    propellers_enabled: bool = True
+
+    def __post_init__(self):
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS} (got {self.controller!r})")
+        if self.plant not in PLANTS:
+            raise ValueError(f"plant must be one of {PLANTS} (got {self.plant!r})")
+        if self.sensing is not None and self.sensing not in SENSING:
+            raise ValueError(f"sensing must be one of {SENSING} (got {self.sensing!r})")
+        if self.duration is not None and not self.duration > 0:
+            raise ValueError(f"duration must be positive seconds (got {self.duration!r})")
+        if self.seed is not None and (not isinstance(self.seed, int) or self.seed < 0):
+            raise ValueError(f"seed must be a non-negative integer (got {self.seed!r})")
+
+
+def simulate_request(request: RunRequest, params: Params, progress: bool = True):
+    """Run one request and return the simulator's `SimResult`."""
+    from hopopt.sim import simulate
+
+    controller = make_controller(request.controller, params, request.propellers_enabled)
+    result = simulate(
+        params,
+        request.scenario,
+        controller,
+        plant=request.plant,
+        sensing=request.sensing,
+        seed=request.seed,
+        duration=request.duration,
+        progress=progress,
+        propellers_enabled=request.propellers_enabled,
+    )
+    result.meta.setdefault("controller", request.controller)
+    return result
+
+
+def run(request: RunRequest, params: Params, out_dir: str | Path, progress: bool = True, figures: bool = True):
+    """Run one request and write `log.npz`, `summary.json`, `params.json` and the figures into out_dir."""
+    from hopopt.analysis.run_figures import save_run
+
+    result = simulate_request(request, params, progress=progress)
+    out = Path(out_dir)
+    outputs = save_run(result, params, out, figures=figures)
+    write_json_atomically(out / "params.json", params_record(params))
+    return outputs
+
+
+def params_record(params: Params) -> dict:
+    """The full parameter set as JSON-able rows, saved beside every run for reproducibility."""
+    return {
+        "source": params.source_path,
+        "values": {
+            name: {"value": list(q.value) if isinstance(q.value, tuple) else q.value, "unit": q.unit, "source": q.source}
+            for name, q in params.rows()
+        },
+    }
