@@ -1,0 +1,108 @@
+"""Real-time factor of the simulator on a scenario (default `indoor`): SRB + Python HFA, SRB + onboard twin, multibody.
+
+Targets (the simulator issue): at least 5x on the SRB plant with the Python
+HFA, 20x on the SRB plant with the onboard twin (the generated C HFA) in the
+loop, 1x on the multibody plant. The real-time factor is simulated time over
+the wall time of the sampled-data loop and the log's assembly (plant and
+controller construction excluded; a warm-up run builds and caches the
+compiled functions first). A run that falls ends early; its factor is over
+the time it simulated, and the table says so. Not a test: nothing is asserted.
+
+    python benchmarks/sim_speed.py [--scenario indoor] [--runs 3] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+
+import numpy as np
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+from hopopt.params import load  # noqa: E402
+from hopopt.sim import simulate  # noqa: E402
+
+TARGETS = {"srb": 5.0, "srb_onboard": 20.0, "multibody": 1.0}
+
+
+def _controller(kind: str, params):
+    if kind == "srb_onboard":
+        from hopopt.codegen.onboard import OnboardHFAController
+
+        return OnboardHFAController(params)
+    from hopopt.hfa import HFAController
+
+    return HFAController(params)
+
+
+def measure(kind: str, scenario: str, runs: int, params, duration: float | None) -> dict:
+    plant = "multibody" if kind == "multibody" else "srb"
+    simulate(params, scenario, _controller(kind, params), plant=plant, duration=0.1, progress=False)  # warm-up
+    factors, simulated, fell, step_us = [], [], [], []
+    for _ in range(runs):
+        result = simulate(params, scenario, _controller(kind, params), plant=plant, duration=duration, progress=False)
+        factors.append(float(result.meta["realtime_factor"]))
+        simulated.append(float(result.meta["simulated_s"]))
+        fell.append(result.meta["fall_time_s"])
+        step_us.append(float(np.median(result.log["controller_step_us"])))
+    return {
+        "plant": plant,
+        "controller": "onboard twin (C)" if kind == "srb_onboard" else "Python HFA",
+        "realtime_factor_median": statistics.median(factors),
+        "realtime_factors": factors,
+        "simulated_s": simulated,
+        "fall_time_s": fell,
+        "controller_step_us_median": statistics.median(step_us),
+        "target": TARGETS[kind],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="indoor", help="packaged scenario name or TOML path (default: indoor)")
+    parser.add_argument("--runs", type=int, default=3, help="timed runs per configuration (default: 3)")
+    parser.add_argument("--duration", type=float, default=None, help="override the scenario duration, s")
+    parser.add_argument("--only", choices=sorted(TARGETS), action="append", help="measure only these configurations")
+    parser.add_argument("--json", default=None, help="also write the results as JSON to this path")
+    args = parser.parse_args(argv)
+    if args.runs < 1:
+        parser.error("--runs must be at least 1")
+    params = load()
+    results = {}
+    for kind in args.only or list(TARGETS):
+        results[kind] = measure(kind, args.scenario, args.runs, params, args.duration)
+    header = f"{'configuration':<14} {'controller':<18} {'RTF median':>10} {'target':>7} {'runs':>22} {'simulated s':>12} {'ctrl us':>8}  note"
+    print(f"# {args.scenario}, {args.runs} runs each, {platform.processor() or platform.machine()}, {os.cpu_count()} cpus")
+    print(header)
+    print("-" * len(header))
+    for kind, r in results.items():
+        runs = ", ".join(f"{f:.1f}" for f in r["realtime_factors"])
+        falls = [t for t in r["fall_time_s"] if t is not None]
+        note = f"fell at {falls[0]:.2f} s" if falls else ""
+        met = "ok" if r["realtime_factor_median"] >= r["target"] else "BELOW TARGET"
+        print(
+            f"{kind:<14} {r['controller']:<18} {r['realtime_factor_median']:>10.2f} {r['target']:>6.0f}x {runs:>22} "
+            f"{statistics.median(r['simulated_s']):>12.2f} {r['controller_step_us_median']:>8.0f}  {met} {note}"
+        )
+    if args.json:
+        payload = dict(results)
+        payload["_meta"] = {
+            "scenario": args.scenario,
+            "runs": args.runs,
+            "python": sys.version.split()[0],
+            "machine": platform.platform(),
+            "cpus": os.cpu_count(),
+        }
+        with open(args.json, "w") as stream:
+            json.dump(payload, stream, indent=2)
+            stream.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,29 @@
+"""The hybrid event-driven simulator (DESIGN.md, "Simulator").
+
+`simulate(params, scenario, controller, plant="srb" | "multibody", ...)` runs a
+scenario (`load_scenario`) with any `hopopt.interface.Controller` in the loop
+and returns a `SimResult` whose `log` is a `RunLog` indexed by signal name.
+The simulator imports no controller.
+"""
+
+from hopopt.sim.contact import ContactLaw, ContactMode, Patch, Terrain
+from hopopt.sim.integrator import ControllerOff, HybridIntegrator, IntegratorSettings, SimResult, simulate
+from hopopt.sim.log import EventRecord, RunLog
+from hopopt.sim.scenario import Scenario, ScenarioError, load_scenario
+
+__all__ = [
+    "simulate",
+    "SimResult",
+    "RunLog",
+    "EventRecord",
+    "load_scenario",
+    "Scenario",
+    "ScenarioError",
+    "ControllerOff",
+    "HybridIntegrator",
+    "IntegratorSettings",
+    "ContactMode",
+    "ContactLaw",
+    "Patch",
+    "Terrain",
+]

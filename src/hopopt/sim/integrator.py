@@ -1,0 +1,654 @@
+"""Event-driven hybrid integration and the sampled-data loop (`simulate`).
+
+`HybridIntegrator.advance(state, u, t0, t1)` integrates a plant's current
+mode with the inputs held, in sub-steps of at most `plant.max_step(state)`,
+and after every sub-step checks the mode's witness functions (`Event`s, all
+"falling": they fire when the guard goes from positive to negative). A
+crossing is located by the Illinois method on the guard of the step map,
+s -> guard(step(state, u, s)), to a bracket below `time_tol` (1e-10 s, so
+every event is within 1e-9 s), the state is advanced to the end of the
+bracket (just past the crossing), the event's reset map is applied and
+integration continues in the new mode. After every reset and at the start
+of every input segment the new mode's guards are evaluated at once; a guard
+already violated fires immediately (an event cascade at one instant, e.g.
+touchdown into a stick mode whose normal force is already negative). Arming:
+a guard that starts on its boundary (|g| below `arm_tol`, like the foot
+height right after liftoff) fires at zero only after it has left the
+boundary once; until then only a clear violation (g < -tol) fires it.
+
+Zeno guard: more than `max_cascade` events at one instant, or more than
+`zeno_max_events` inside `zeno_window` seconds, is reported as an event
+named "zeno" and resolved: the cascade is run to the least constrained mode
+it visited (`plant.mode_rank`: flight < slip < stick) and the events that
+would leave that mode are suppressed until the end of the current input
+segment (at most one control period); a burst suppresses its most frequent
+event the same way. Integration therefore always advances.
+
+`simulate(params, scenario, controller, ...)` runs the sampled-data loop: at
+each tick t_k = k / rate_hz the sensors sample the plant (`Estimator`), the
+controller computes an `Actuation` from the estimate and the command, the
+actuators limit it, and it is applied under a zero-order hold from
+t_k + delay (link latency, `LatencyModel`) until the next one takes over.
+Push start and end times split the interval too. Every tick is logged
+(`RunLog`): true state, estimate, command, actuation, diagnostics, contact
+mode, controller phase, event count; events are logged with their times.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from hopopt.interface import Actuation, Command, Controller, StateEstimate
+from hopopt.models import so3
+from hopopt.models.leg3rsr import chain_frames
+from hopopt.params import Params
+from hopopt.sim.actuators import Actuators
+from hopopt.sim.contact import ContactMode
+from hopopt.sim.disturbances import DisturbanceModel
+from hopopt.sim.log import EventRecord, LogBuilder, RunLog
+from hopopt.sim.plant import Event, HybridState, InitialCondition, PlantError, make_plant
+from hopopt.sim.scenario import Scenario, load_scenario
+from hopopt.sim.sensing import Estimator, LatencyModel, preset
+
+__all__ = ["IntegratorSettings", "HybridIntegrator", "SimResult", "simulate", "ControllerOff", "FALL_ANGLE"]
+
+FALL_ANGLE = math.radians(60.0)  # |roll| or |pitch| above this is a fall
+
+
+@dataclass(frozen=True)
+class IntegratorSettings:
+    """time_tol (s): event bracket width; max_cascade: events at one instant before the Zeno guard acts;
+    zeno_window (s) / zeno_max_events: burst detection; max_root_iterations per event."""
+
+    time_tol: float = 1e-10
+    max_cascade: int = 8
+    zeno_window: float = 1e-3
+    zeno_max_events: int = 40
+    max_root_iterations: int = 100
+
+
+class HybridIntegrator:
+    """Event location, resets and the Zeno guard for one plant (owns its bookkeeping)."""
+
+    def __init__(self, plant, settings: IntegratorSettings | None = None):
+        self.plant = plant
+        self.settings = settings or IntegratorSettings()
+        self._events: tuple[Event, ...] = ()
+        self._armed: list[bool] = []
+        self._key = None
+        self._g = np.zeros(0)
+        self._suppressed: set[str] = set()
+        self._cascade = 0
+        self._cascade_t = -math.inf
+        self._cascade_modes: list[ContactMode] = []
+        self._zeno_target: int | None = None
+        self._recent: deque = deque()
+        self.last_aux = np.zeros(0)
+        self._aux = np.zeros(0)
+        self._valid = False  # _g and _aux hold the guards / aux of the current state
+        self.n_steps = 0
+        self.n_root_evaluations = 0
+        self.n_zeno = 0
+
+    # --- bookkeeping -------------------------------------------------------- #
+
+    def _refresh(self, state: HybridState) -> None:
+        key = (state.mode, state.patch)
+        if key != self._key:
+            self._events = tuple(self.plant.events(state.mode, state))
+            self._armed = [False] * len(self._events)
+            self._key = key
+
+    def _fire(self, state: HybridState, u: np.ndarray, t: float, event: Event, records: list) -> None:
+        mode_from = state.mode
+        self._valid = False
+        info = event.reset(state, u)
+        records.append(EventRecord(float(t), event.name, int(mode_from), int(state.mode), info))
+        self._key = None
+        self._refresh(state)
+        s = self.settings
+        if abs(t - self._cascade_t) <= 1e-12:
+            self._cascade += 1
+        else:
+            self._cascade, self._cascade_t, self._cascade_modes = 1, t, [mode_from]
+        self._cascade_modes.append(state.mode)
+        if self._cascade > s.max_cascade and self._zeno_target is None:
+            self._zeno_target = min(self.plant.mode_rank(m) for m in self._cascade_modes)
+        self._recent.append((t, event.name))
+        while self._recent and self._recent[0][0] < t - s.zeno_window:
+            self._recent.popleft()
+        if len(self._recent) > s.zeno_max_events:
+            name, count = Counter(n for _, n in self._recent).most_common(1)[0]
+            self._suppressed.add(name)
+            self.n_zeno += 1
+            records.append(EventRecord(float(t), "zeno", int(state.mode), int(state.mode),
+                                       {"kind": "burst", "event": name, "count": count, "window_s": s.zeno_window}))
+            self._recent.clear()
+
+    def _settle(self, state: HybridState, u: np.ndarray, t: float, records: list) -> None:
+        """Fire every event whose guard is violated at this instant (the cascade), then store the guards."""
+        while True:
+            self._refresh(state)
+            if self._valid and state.mode is ContactMode.FLIGHT:
+                # Flight guards (foot height, patch margins) do not depend on the inputs:
+                # the last accepted step's end values are this state's.
+                g, aux = self._g, self._aux
+            else:
+                out = self.plant.step(state, u, 0.0)
+                g, aux = out.guards.copy(), out.aux.copy()
+            runaway = self._cascade > 4 * self.settings.max_cascade
+            at_target = self._zeno_target is not None and self.plant.mode_rank(state.mode) <= self._zeno_target
+            if at_target or runaway:
+                # Zeno guard: stay in this (least constrained) mode for the rest of the segment.
+                violated = [ev.name for ev in self._events if g[ev.index] < 0]
+                self._suppressed.update(violated)
+                self.n_zeno += 1
+                records.append(EventRecord(float(t), "zeno", int(state.mode), int(state.mode),
+                                           {"kind": "cascade", "events": self._cascade, "suppressed": violated}))
+                self._zeno_target = None
+                self._cascade = 0
+            immediate = None
+            for i, ev in enumerate(self._events):
+                if ev.name in self._suppressed:
+                    continue
+                gi = g[ev.index]
+                if gi < -ev.tol or (self._armed[i] and gi < 0):
+                    immediate = ev
+                    break
+                if gi > ev.arm_tol:
+                    self._armed[i] = True
+            if immediate is None:
+                self._g, self._aux, self._valid = g, aux, True
+                self.last_aux = aux
+                return
+            self._fire(state, u, t, immediate, records)
+
+    def _locate(self, state: HybridState, u: np.ndarray, index: int, threshold: float, h: float) -> float:
+        """Smallest s in (0, h] with guard(step(state, u, s)) < threshold (Illinois, bracket < time_tol)."""
+        plant, tol = self.plant, self.settings.time_tol
+        a, fa = 0.0, float(self._g[index]) - threshold
+        if fa < 0:
+            return 0.0
+        b = h
+        fb = float(plant.step(state, u, b).guards[index]) - threshold
+        side = 0
+        previous = None
+        for _ in range(self.settings.max_root_iterations):
+            if b - a <= tol:
+                break
+            s = (a * fb - b * fa) / (fb - fa) if fb != fa else 0.5 * (a + b)
+            if not (a < s < b):
+                s = 0.5 * (a + b)
+            if previous is not None and abs(s - previous) < 0.5 * tol:
+                # The secant estimate has converged: probe just beyond it to close the bracket.
+                s = min(s + 0.5 * tol, 0.5 * (s + b)) if side == 1 else max(s - 0.5 * tol, 0.5 * (a + s))
+            previous = s
+            fs = float(plant.step(state, u, s).guards[index]) - threshold
+            self.n_root_evaluations += 1
+            if fs < 0:
+                b, fb = s, fs
+                if side == -1:
+                    fa *= 0.5
+                side = -1
+            else:
+                a, fa = s, fs
+                if side == 1:
+                    fb *= 0.5
+                side = 1
+        return b
+
+    # --- integration ----------------------------------------------------------- #
+
+    def start(self, state: HybridState, u: np.ndarray, t: float, records: list) -> None:
+        """Settle the state at t under inputs u (immediate events) without advancing time."""
+        self._settle(state, u, t, records)
+
+    def advance(self, state: HybridState, u: np.ndarray, t0: float, t1: float, records: list) -> None:
+        """Integrate from t0 to t1 with u held, locating and applying events; appends `EventRecord`s."""
+        plant = self.plant
+        self._settle(state, u, t0, records)
+        self.start_aux = self.last_aux
+        t = t0
+        while t1 - t > 1e-13:
+            h = plant.max_step(state)
+            if t + h >= t1 - 1e-12:
+                h = t1 - t
+            out = plant.step(state, u, h)
+            self.n_steps += 1
+            g = out.guards
+            crossed = None
+            for i, ev in enumerate(self._events):
+                if ev.name in self._suppressed:
+                    continue
+                threshold = 0.0 if self._armed[i] else -ev.tol
+                if g[ev.index] < threshold:
+                    if crossed is None:
+                        crossed = []
+                    crossed.append((ev, threshold))
+            if crossed is None:
+                for i, ev in enumerate(self._events):
+                    if not self._armed[i] and g[ev.index] > ev.arm_tol:
+                        self._armed[i] = True
+                self._g, self._aux = g.copy(), out.aux.copy()
+                # accept() returns True when it moved the state off the step's end point (a projection).
+                self._valid = not plant.accept(state, out)
+                t += h
+                continue
+            best = None
+            for ev, threshold in crossed:
+                s = self._locate(state, u, ev.index, threshold, h)
+                if best is None or s < best[0]:
+                    best = (s, ev)
+            s, ev = best
+            if s > 0:
+                plant.accept(state, plant.step(state, u, s))
+            self._valid = False
+            t += s
+            self._fire(state, u, t, ev, records)
+            self._settle(state, u, t, records)
+        self._suppressed.clear()
+
+
+# --------------------------------------------------------------------------- #
+# Sampled-data loop
+# --------------------------------------------------------------------------- #
+
+
+class ControllerOff:
+    """"Controller off": zero hip torques, zero thrusts (tests and passive drops)."""
+
+    def __init__(self, rate_hz: float = 500.0):
+        self.rate_hz = float(rate_hz)
+
+    def reset(self, estimate: StateEstimate) -> None:
+        pass
+
+    def step(self, t: float, estimate: StateEstimate, command: Command) -> Actuation:
+        return Actuation(tau_m=np.zeros(3), thrusts=np.zeros(3), diagnostics={"phase": 0})
+
+
+@dataclass
+class SimResult:
+    """A run: `log` (a `RunLog`, indexed by signal name), `events` (`EventRecord`s), `meta` (dict)."""
+
+    log: RunLog
+    events: list[EventRecord]
+    meta: dict = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.log[name]
+
+    @property
+    def fell(self) -> bool:
+        return bool(self.meta.get("fell", False))
+
+
+def _initial_condition(params: Params, scenario: Scenario, terrain, leg) -> InitialCondition:
+    init = scenario.initial
+    x, y = init.position_xy
+    apex = params.hfa.h_des if init.apex_height is None else init.apex_height
+    z = terrain.height(x, y) + apex
+    R = so3.rpy_to_R(np.array(init.rpy))
+    q = leg.ik([0.0, 0.0, -params.robot.l0])
+    return InitialCondition(
+        p=np.array([x, y, z]), v=np.array(init.velocity), R=np.asarray(R), omega=np.array(init.omega),
+        q=q, qd=np.zeros(3), thrust=np.zeros(3),
+    )  # fmt: skip
+
+
+class _Codes:
+    """Maps the string values of a diagnostic to stable integer codes."""
+
+    def __init__(self):
+        self.codes: dict[str, dict[str, int]] = {}
+
+    def code(self, key: str, value: str) -> int:
+        table = self.codes.setdefault(key, {})
+        if value not in table:
+            table[value] = len(table)
+        return table[value]
+
+
+def simulate(
+    params: Params,
+    scenario,
+    controller,
+    plant: str = "srb",
+    sensing=None,
+    seed: int | None = None,
+    duration: float | None = None,
+    progress: bool = True,
+    propellers_enabled: bool = True,
+    plant_options: dict | None = None,
+    integrator_settings: IntegratorSettings | None = None,
+    stop_on_fall: bool = True,
+) -> SimResult:
+    """Run `scenario` with `controller` in the loop on the chosen plant.
+
+    params: the robot (`hopopt.params.load()`); scenario: a `Scenario`, a
+    packaged name or a path; controller: any object with the `Controller`
+    protocol (rate_hz, reset, step); plant: "srb" or "multibody"; sensing:
+    "ideal", "realistic" or a `SensingPreset` (default: the scenario's);
+    seed (default: the scenario's) drives every random stream (terrain noise,
+    sensors, latency, wind) through one `numpy.random.SeedSequence`;
+    duration (s, default: the scenario's); propellers_enabled=False forces
+    zero thrust (the controller is expected to be built leg-only by the
+    caller); plant_options: keyword arguments of the plant class;
+    stop_on_fall: end the run at the first fall (trunk or rotor on the
+    ground, |roll| or |pitch| above 60 deg) or plant failure.
+    """
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+    scenario = load_scenario(scenario)
+    if not isinstance(controller, Controller):
+        raise TypeError(f"controller must implement the Controller protocol (rate_hz, reset, step); got {type(controller).__name__}")
+    rate = float(controller.rate_hz)
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"controller.rate_hz must be positive (got {controller.rate_hz!r})")
+    sensing_preset = preset(scenario.sensing if sensing is None else sensing)
+    seed = scenario.seed if seed is None else seed
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer (got {seed!r})")
+    duration = scenario.duration if duration is None else duration
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a positive number of seconds (got {duration!r})")
+
+    wall_start = time.perf_counter()
+    rng_terrain, rng_sensors, rng_latency, rng_wind = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(4)
+    )
+    terrain = scenario.terrain.realize(rng_terrain)
+    the_plant = make_plant(plant, params, terrain, **(plant_options or {}))
+    integrator = HybridIntegrator(the_plant, integrator_settings)
+    estimator = Estimator(params, sensing_preset, rng_sensors)
+    period = 1.0 / rate
+    latency = LatencyModel(sensing_preset, rng_latency, period)
+    disturbances = DisturbanceModel(scenario.disturbances(params), rng_wind)
+    actuators = Actuators(params, propellers_enabled=propellers_enabled)
+    schedule = scenario.command
+
+    state = the_plant.reset(_initial_condition(params, scenario, terrain, the_plant.leg))
+    n_ticks = int(round(duration * rate))
+    records: list[EventRecord] = []
+    u_prev = the_plant.pack_input(np.zeros(3), np.zeros(3))
+    integrator.start(state, u_prev, 0.0, records)
+
+    first = the_plant.state_vector(state)
+    estimator.reset(0.0, first.p, first.v, float(np.linalg.norm(the_plant.true_state(state).p_foot)))
+    estimate0 = estimator.measure(0.0, first.p, first.v, first.R, first.omega, first.q, first.qd)
+    controller.reset(estimate0)
+
+    builder = LogBuilder(n_ticks)
+    ch_t = builder.channel("t")
+    ch_x = builder.channel("_x", (the_plant.log_size,))
+    ch_aux = builder.channel("_aux", (len(integrator.last_aux),))
+    ch_est = builder.channel("_est", (24,))
+    ch_cmd = builder.channel("_cmd", (3,))
+    ch_act = builder.channel("_act", (12,))
+    ch_misc = builder.channel("_misc", (8,))
+    ch_mode = builder.channel("contact_mode", (), np.int8)
+    ch_patch = builder.channel("patch", (), np.int16)
+    ch_est_contact = builder.channel("est_contact", (), np.int8)
+    codes = _Codes()
+    F_wind = np.zeros(3)
+    skipped_diagnostics: set[str] = set()
+
+    fall_detector = _FallDetector(params, terrain)
+    fell, fall_time, fall_reason = False, None, None
+    tick_times = np.arange(n_ticks) * period
+    v_des_table = np.column_stack([np.interp(tick_times, schedule.t, schedule.v_x), np.interp(tick_times, schedule.t, schedule.v_y)])
+    command_cache: tuple | None = None
+    diagnostics_log: list[dict] = []  # converted to signals after the loop (cheaper than per-tick writes)
+    has_wind = scenario.wind is not None
+    bar = None
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_ticks, unit="tick", desc=f"{scenario.name}/{the_plant.name}", mininterval=0.5, leave=False)
+    loop_start = time.perf_counter()
+    sv = the_plant.state_vector(state)
+    for k in range(n_ticks):
+        t = k * period
+        estimate = estimator.measure(t, sv.p, sv.v, sv.R, sv.omega, sv.q, sv.qd)
+        v_des = v_des_table[k]
+        if command_cache is None or command_cache[0][0] != v_des[0] or command_cache[0][1] != v_des[1]:
+            command_cache = (v_des, Command(v_xy_des=v_des, h_des=schedule.h_des))
+        command = command_cache[1]
+        tic = time.perf_counter()
+        actuation = controller.step(t, estimate, command)
+        controller_us = (time.perf_counter() - tic) * 1e6
+        applied = actuators.apply(actuation.tau_m, actuation.thrusts)
+        delay = latency.sample()
+        if has_wind:
+            F_wind = disturbances.wind_force(sv.v)
+            disturbances.advance_wind(period)
+
+        # Log the tick (the state sampled at t, before the new actuation acts).
+        ch_t[k] = t
+        ch_x[k] = the_plant.log_vector(state)
+        ch_est[k] = np.concatenate((estimate.p, estimate.v, estimate.R.ravel(), estimate.omega, estimate.q, estimate.qd))
+        ch_cmd[k, 0:2] = v_des
+        ch_cmd[k, 2] = np.nan if command.h_des is None else command.h_des
+        ch_act[k] = np.concatenate((actuation.tau_m, actuation.thrusts, applied.tau_m, applied.thrust_cmd))
+        ch_mode[k] = int(state.mode)
+        ch_est_contact[k] = estimator.stance
+        ch_patch[k] = state.patch
+        diagnostics_log.append(actuation.diagnostics)
+
+        # Integrate to the next tick under the zero-order hold.
+        t_next = (k + 1) * period
+        t_apply = t + delay
+        breaks = disturbances.breakpoints(t, t_next) if disturbances.pushes else ()
+        if breaks:
+            cuts = sorted({t, t_next, *([t_apply] if delay > 0 else []), *breaks})
+        elif delay > 0:
+            cuts = (t, t_apply, t_next)
+        else:
+            cuts = (t, t_next)
+        u_new = the_plant.pack_input(applied.tau_m, applied.thrust_cmd, F_wind)
+        if has_wind:
+            u_prev = u_prev.copy()
+            u_prev[6:9] = F_wind  # the wind of this tick acts under the previous actuation too
+        n_events_before = len(records)
+        try:
+            for i in range(len(cuts) - 1):
+                a, b = cuts[i], cuts[i + 1]
+                u = u_prev if a < t_apply else u_new
+                if disturbances.pushes:
+                    push = disturbances.push_inputs(0.5 * (a + b), sv.R)
+                    if push.active:
+                        u = u.copy()
+                        u[6:9] += push.F_extra
+                        u[9:12] += push.tau_extra
+                        u[12:15] = push.F_point
+                        u[15:18] = push.r_point
+                integrator.advance(state, u, a, b, records)
+                if i == 0:
+                    ch_aux[k] = integrator.start_aux
+            reason = the_plant.check(state)
+        except PlantError as err:  # raised by a plant whose state left its domain mid-step
+            reason = f"plant: {err}"
+        u_prev = u_new
+        misc = ch_misc[k]
+        misc[0], misc[1], misc[2] = controller_us, delay, len(records) - n_events_before
+        if has_wind:
+            misc[3:6] = F_wind
+            misc[6:8] = disturbances.wind_velocity[:2]
+        else:
+            misc[3:8] = 0.0
+        builder.count = k + 1
+        sv = the_plant.state_vector(state)  # the next tick's sample
+        if reason is None:
+            reason = fall_detector(sv)
+        if reason is not None:
+            fell, fall_time, fall_reason = True, t_next, reason
+            if stop_on_fall:
+                break
+        if bar is not None and k % 50 == 49:
+            bar.update(50)
+    if bar is not None:
+        bar.close()
+
+    builder.count = len(diagnostics_log)
+    logger = _DiagnosticsLogger(builder, codes, skipped_diagnostics)
+    for k, diagnostics in enumerate(diagnostics_log):
+        logger.log(k, diagnostics)
+    arrays = builder.finish()
+    signals = _signals(the_plant, arrays, params)
+    loop_wall = time.perf_counter() - loop_start  # the loop and the log's assembly
+    sim_time = builder.count * period
+    meta = {
+        "scenario": scenario.name,
+        "scenario_path": scenario.source_path,
+        "controller": type(controller).__name__,
+        "controller_rate_hz": rate,
+        "plant": the_plant.name,
+        "sensing": sensing_preset.name,
+        "seed": int(seed),
+        "duration_s": float(duration),
+        "simulated_s": float(sim_time),
+        "propellers_enabled": bool(propellers_enabled),
+        "params_source": params.source_path,
+        "fell": fell,
+        "fall_time_s": fall_time,
+        "fall_reason": fall_reason,
+        "wall_time_s": time.perf_counter() - wall_start,
+        "loop_wall_time_s": loop_wall,
+        "realtime_factor": sim_time / loop_wall if loop_wall > 0 else math.inf,
+        "contact_modes": {m.name.lower(): int(m) for m in ContactMode},
+        "patches": [p.name for p in terrain.patches],
+        "diagnostic_codes": codes.codes,
+        "diagnostics_not_logged": sorted(skipped_diagnostics),
+        "integrator": {"steps": integrator.n_steps, "root_evaluations": integrator.n_root_evaluations,
+                       "zeno": integrator.n_zeno},
+        "l0": params.robot.l0,
+    }  # fmt: skip
+    log = RunLog(signals, records, meta)
+    return SimResult(log=log, events=records, meta=meta)
+
+
+class _DiagnosticsLogger:
+    """Writes a controller's diagnostics dict into per-key channels (numbers, small arrays, string codes).
+
+    The channel of each key is set up at its first appearance (float for
+    numbers and booleans, the value's shape for arrays up to 64 entries, an
+    integer code for strings and enums); values of another type later are
+    skipped and listed in the run's metadata.
+    """
+
+    def __init__(self, builder: LogBuilder, codes: "_Codes", skipped: set):
+        self.builder, self.codes, self.skipped = builder, codes, skipped
+        self.keys = None
+        self.writers: list = []
+
+    def _setup(self, diagnostics: dict) -> None:
+        known = {w[0] for w in self.writers}
+        for key, value in diagnostics.items():
+            if key in known or key in self.skipped:
+                continue
+            name = "phase" if key == "phase" else f"diag_{key}"
+            if isinstance(value, Enum):
+                value = value.value
+            if isinstance(value, str):
+                self.writers.append((key, self.builder.channel(name, (), np.int16), True))
+            elif isinstance(value, (bool, np.bool_, int, float, np.integer, np.floating)):
+                self.writers.append((key, self.builder.channel(name, (), float), False))
+            else:
+                try:
+                    array = np.asarray(value, dtype=float)
+                except (TypeError, ValueError):
+                    self.skipped.add(key)
+                    continue
+                if array.size > 64:
+                    self.skipped.add(key)
+                    continue
+                self.writers.append((key, self.builder.channel(name, array.shape, float), False))
+        self.keys = set(diagnostics.keys())
+
+    def log(self, k: int, diagnostics: dict) -> None:
+        if self.keys is None or diagnostics.keys() != self.keys:
+            self._setup(diagnostics)
+        for key, channel, coded in self.writers:
+            value = diagnostics.get(key)
+            if value is None:
+                continue
+            try:
+                if coded:
+                    channel[k] = self.codes.code(key, str(value.value if isinstance(value, Enum) else value))
+                else:
+                    channel[k] = value
+            except (TypeError, ValueError):
+                self.skipped.add(key)
+
+
+class _FallDetector:
+    """|roll| or |pitch| above 60 deg, or a trunk point (CoM, hips, rotor hubs) at or below the ground."""
+
+    NAMES = ("trunk", "hip_1", "hip_2", "hip_3", "rotor_1", "rotor_2", "rotor_3")
+
+    def __init__(self, params: Params, terrain):
+        self.terrain = terrain
+        self.body_points = np.vstack([np.zeros(3), chain_frames(params.robot.leg).hips, params.robot.rotors.positions])
+        self._points = [tuple(p) for p in self.body_points.tolist()]
+        self._ground_xy = (math.inf, math.inf)
+        self._ground = 0.0
+
+    def __call__(self, sample) -> str | None:
+        """sample: the plant's `state_vector` (p (3,) W, R (3, 3))."""
+        R = sample.R
+        x = sample.p
+        roll = math.atan2(R[2, 1], R[2, 2])
+        pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+        if abs(roll) > FALL_ANGLE or abs(pitch) > FALL_ANGLE:
+            return f"attitude: roll {math.degrees(roll):.1f} deg, pitch {math.degrees(pitch):.1f} deg"
+        px, py = float(x[0]), float(x[1])
+        # Cheap screen first (the ground under the CoM, refreshed every 5 cm of travel):
+        # only look up the ground under each point when the trunk is low.
+        if abs(px - self._ground_xy[0]) + abs(py - self._ground_xy[1]) > 0.05:
+            self._ground_xy = (px, py)
+            self._ground = self.terrain.height(px, py)
+        # Lowest trunk point: the body points' heights are R[2] . r (no more than the hub radius below).
+        r20, r21, r22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+        lowest = float(x[2]) + min(r20 * b[0] + r21 * b[1] + r22 * b[2] for b in self._points)
+        if lowest - self._ground > 0.3:
+            return None
+        points = x[0:3] + self.body_points @ R.T
+        for name, point in zip(self.NAMES, points):
+            if point[2] <= self.terrain.height(float(point[0]), float(point[1])):
+                return f"contact: {name} touched the ground"
+        return None
+
+
+def _signals(plant, arrays: dict, params: Params) -> dict[str, np.ndarray]:
+    """Named signals from the packed per-tick arrays."""
+    signals = {k: v for k, v in arrays.items() if not k.startswith("_")}
+    signals.update(plant.log_signals(arrays["_x"], arrays["_aux"]))
+    est = arrays["_est"]
+    R_est = est[:, 6:15].reshape(-1, 3, 3)
+    rpy_est = np.stack([
+        np.arctan2(R_est[:, 2, 1], R_est[:, 2, 2]), np.arcsin(np.clip(-R_est[:, 2, 0], -1, 1)),
+        np.arctan2(R_est[:, 1, 0], R_est[:, 0, 0]),
+    ], axis=1)  # fmt: skip
+    signals.update({
+        "est_p": est[:, 0:3], "est_v": est[:, 3:6], "est_v_x": est[:, 3], "est_v_y": est[:, 4],
+        "est_R": R_est, "est_rpy": rpy_est, "est_roll": rpy_est[:, 0], "est_pitch": rpy_est[:, 1],
+        "est_yaw": rpy_est[:, 2], "est_omega": est[:, 15:18], "est_q": est[:, 18:21], "est_qd": est[:, 21:24],
+    })  # fmt: skip
+    cmd = arrays["_cmd"]
+    signals.update({"cmd_v_xy": cmd[:, 0:2], "cmd_v_x": cmd[:, 0], "cmd_v_y": cmd[:, 1], "cmd_h_des": cmd[:, 2]})
+    act = arrays["_act"]
+    signals.update({"tau_cmd": act[:, 0:3], "thrust_cmd": act[:, 3:6], "tau_applied": act[:, 6:9], "thrust_applied": act[:, 9:12]})
+    misc = arrays["_misc"]
+    signals.update({
+        "controller_step_us": misc[:, 0], "delay_s": misc[:, 1], "events_in_tick": misc[:, 2].astype(int),
+        "F_wind": misc[:, 3:6], "wind_xy": misc[:, 6:8],
+    })  # fmt: skip
+    signals["in_contact"] = arrays["contact_mode"] != int(ContactMode.FLIGHT)
+    return signals

@@ -1,0 +1,394 @@
+"""Scenarios: one TOML file per experiment (terrain, command schedule, disturbances, duration, start).
+
+`load_scenario(name_or_path)` resolves a packaged name (`indoor`, `outdoor`,
+`push`, `slope`: `hopopt/configs/scenarios/NAME.toml`) or a path, validates
+every field (unknown keys are rejected; errors raise `ScenarioError`, a
+ValueError, whose message starts with the dotted field name) and returns a
+frozen `Scenario`. File layout (units are in the key names):
+
+    name = "indoor"               # optional, defaults to the file name
+    description = "..."
+    duration_s = 9.4
+    seed = 0
+    sensing = "realistic"         # "ideal" | "realistic"
+
+    [initial]                     # dropped from rest at the apex by default
+    apex_height_m = 0.664         # CoM height above the ground under it (default: hfa.h_des)
+    position_xy_m = [0.0, 0.0]
+    velocity_mps = [0.0, 0.0, 0.0]
+    rpy_deg = [0.0, 0.0, 0.0]
+    omega_radps = [0.0, 0.0, 0.0]
+
+    [command]                     # piecewise linear in time, held after the last point
+    t_s = [0.0, 1.0]
+    v_x_mps = [0.0, 0.3]
+    v_y_mps = [0.0, 0.0]
+    h_des_m = 0.664               # optional apex command; omitted: the controller's h_des
+
+    [[terrain]]                   # patches, first match wins; the last one covers the plane
+    name = "floor"
+    law = "rigid"                 # or "compliant" (stiffness_Npm, damping_Nspm, exponent)
+    mu = 0.8
+    x_range_m = [0.0, 5.0]        # optional (default: unbounded)
+    height_m = 0.0
+    slope_deg = 0.0
+    slope_azimuth_deg = 0.0
+    noise_amplitude_m = 0.0       # RMS of the smooth height noise
+    noise_wavelength_m = 1.0
+
+    [[push]]
+    start_s = 1.5
+    duration_s = 0.05
+    force_N = [0.0, 0.0, -30.0]   # world frame
+    point = "rotor_1"             # "trunk", "rotor_1".."rotor_3", or point_m = [x, y, z] in B
+
+    [wind]
+    mean_mps = [1.0, 0.0, 0.0]
+    gust_std_mps = 0.3
+    gust_time_constant_s = 1.0
+    drag_area_m2 = 0.05
+
+Compliant stiffness is in N/m^exponent ("stiffness_Npm") and damping in
+N s/m^(exponent+1) ("damping_Nspm"), the units of `hunt_crossley_sx`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from hopopt.interface import Command
+from hopopt.sim.contact import ContactLaw, HeightNoise, Patch, Terrain
+from hopopt.sim.disturbances import Disturbances, Push, Wind
+from hopopt.sim.sensing import PRESETS
+
+__all__ = [
+    "ScenarioError",
+    "Scenario",
+    "InitialSpec",
+    "CommandSchedule",
+    "PushSpec",
+    "load_scenario",
+    "scenario_path",
+    "SCENARIO_NAMES",
+]
+
+SCENARIO_NAMES = ("indoor", "outdoor", "push", "slope")
+POINT_NAMES = ("trunk", "rotor_1", "rotor_2", "rotor_3")
+
+
+class ScenarioError(ValueError):
+    """A scenario file breaks a rule; the message names the field."""
+
+
+def scenario_path(name: str) -> Path:
+    """Path of a packaged scenario file."""
+    return Path(str(resources.files("hopopt") / "configs" / "scenarios" / f"{name}.toml"))
+
+
+# --------------------------------------------------------------------------- #
+# Dataclasses
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True)
+class InitialSpec:
+    """Start: CoM apex_height (m) above the ground under it (None: the controller's h_des), at rest by default."""
+
+    apex_height: float | None
+    position_xy: tuple[float, float]
+    velocity: tuple[float, float, float]
+    rpy: tuple[float, float, float]  # rad
+    omega: tuple[float, float, float]  # rad/s, body frame
+
+
+@dataclass(frozen=True)
+class CommandSchedule:
+    """Piecewise-linear velocity command v_xy_des(t) (m/s, W) and an optional constant h_des (m)."""
+
+    t: tuple[float, ...]
+    v_x: tuple[float, ...]
+    v_y: tuple[float, ...]
+    h_des: float | None = None
+
+    def __post_init__(self):
+        t = np.asarray(self.t, dtype=float)
+        if len(t) < 1 or len(self.v_x) != len(t) or len(self.v_y) != len(t):
+            raise ScenarioError("command: t_s, v_x_mps and v_y_mps must be non-empty lists of equal length")
+        if t[0] != 0.0 or np.any(np.diff(t) <= 0):
+            raise ScenarioError(f"command.t_s: must start at 0 and strictly increase (got {list(self.t)})")
+
+    def velocity(self, t: float) -> np.ndarray:
+        """Commanded (v_x, v_y) at time t (linear interpolation, held beyond the last point)."""
+        return np.array([np.interp(t, self.t, self.v_x), np.interp(t, self.t, self.v_y)])
+
+    def command(self, t: float) -> Command:
+        return Command(v_xy_des=self.velocity(t), h_des=self.h_des)
+
+
+@dataclass(frozen=True)
+class PushSpec:
+    """A push as written in the file; `point` is a body point (3,) m or a name resolved with the params."""
+
+    start: float
+    duration: float
+    force: tuple[float, float, float]
+    point: str | tuple[float, float, float]
+
+    def resolve(self, params) -> Push:
+        if isinstance(self.point, str):
+            if self.point == "trunk":
+                point = np.zeros(3)
+            else:
+                point = np.array(params.robot.rotors.positions[int(self.point[-1]) - 1])
+            label = f"push@{self.point}"
+        else:
+            point = np.array(self.point)
+            label = "push@point"
+        return Push(self.start, self.duration, np.array(self.force), point, label)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario (see the module docstring for the file layout)."""
+
+    name: str
+    description: str
+    duration: float  # s
+    seed: int
+    sensing: str
+    initial: InitialSpec
+    command: CommandSchedule
+    terrain: Terrain
+    pushes: tuple[PushSpec, ...]
+    wind: Wind | None
+    source_path: str
+
+    def disturbances(self, params) -> Disturbances:
+        """The disturbances with body points resolved for a parameter set."""
+        return Disturbances(pushes=tuple(p.resolve(params) for p in self.pushes), wind=self.wind)
+
+
+# --------------------------------------------------------------------------- #
+# Parsing
+# --------------------------------------------------------------------------- #
+
+
+def _fail(name: str, rule: str):
+    raise ScenarioError(f"{name}: {rule}")
+
+
+def _keys(name: str, table, allowed: set[str], required: set[str] = frozenset()) -> None:
+    if not isinstance(table, dict):
+        _fail(name, "must be a table")
+    unknown = set(table) - allowed
+    if unknown:
+        _fail(f"{name}.{sorted(unknown)[0]}" if name else sorted(unknown)[0], f"unknown key; allowed: {sorted(allowed)}")
+    missing = required - set(table)
+    if missing:
+        _fail(f"{name}.{sorted(missing)[0]}" if name else sorted(missing)[0], "missing")
+
+
+def _number(name: str, x, rule: str = "any") -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        _fail(name, f"must be a number (got {type(x).__name__} {x!r})")
+    x = float(x)
+    if math.isnan(x) or (math.isinf(x) and rule != "range"):
+        _fail(name, f"must be finite (got {x!r})")
+    if rule == "positive" and not x > 0:
+        _fail(name, f"must be positive (got {x!r})")
+    if rule == "nonnegative" and not x >= 0:
+        _fail(name, f"must be non-negative (got {x!r})")
+    return x
+
+
+def _vector(name: str, x, n: int, rule: str = "any") -> tuple[float, ...]:
+    if not isinstance(x, list) or len(x) != n:
+        _fail(name, f"must be a list of {n} numbers (got {x!r})")
+    return tuple(_number(f"{name}[{i}]", v, rule) for i, v in enumerate(x))
+
+
+def _numbers(name: str, x) -> tuple[float, ...]:
+    if not isinstance(x, list) or not x:
+        _fail(name, f"must be a non-empty list of numbers (got {x!r})")
+    return tuple(_number(f"{name}[{i}]", v) for i, v in enumerate(x))
+
+
+_TOP = {"name", "description", "duration_s", "seed", "sensing", "initial", "command", "terrain", "push", "wind"}
+_INITIAL = {"apex_height_m", "position_xy_m", "velocity_mps", "rpy_deg", "omega_radps"}
+_COMMAND = {"t_s", "v_x_mps", "v_y_mps", "h_des_m"}
+_PATCH = {
+    "name", "law", "mu", "x_range_m", "y_range_m", "height_m", "slope_deg", "slope_azimuth_deg",
+    "stiffness_Npm", "damping_Nspm", "exponent", "noise_amplitude_m", "noise_wavelength_m",
+}  # fmt: skip
+_PUSH = {"start_s", "duration_s", "force_N", "point", "point_m"}
+_WIND = {"mean_mps", "gust_std_mps", "gust_time_constant_s", "drag_area_m2"}
+
+
+def _parse_patch(name: str, table) -> Patch:
+    _keys(name, table, _PATCH, {"name", "law", "mu"})
+    law_kind = table["law"]
+    if law_kind not in ("rigid", "compliant"):
+        _fail(f"{name}.law", f"must be 'rigid' or 'compliant' (got {law_kind!r})")
+    if law_kind == "compliant":
+        for key in ("stiffness_Npm", "damping_Nspm"):
+            if key not in table:
+                _fail(f"{name}.{key}", "required for a compliant patch")
+    else:
+        for key in ("stiffness_Npm", "damping_Nspm", "exponent"):
+            if key in table:
+                _fail(f"{name}.{key}", "only allowed for a compliant patch")
+    try:
+        law = ContactLaw(
+            kind=law_kind,
+            mu=_number(f"{name}.mu", table["mu"], "positive"),
+            stiffness=_number(f"{name}.stiffness_Npm", table.get("stiffness_Npm", 0.0), "nonnegative"),
+            damping=_number(f"{name}.damping_Nspm", table.get("damping_Nspm", 0.0), "nonnegative"),
+            exponent=_number(f"{name}.exponent", table.get("exponent", 1.0), "positive"),
+        )
+    except ValueError as err:
+        if isinstance(err, ScenarioError):
+            raise
+        _fail(name, str(err))
+    ranges = {}
+    for key in ("x_range_m", "y_range_m"):
+        ranges[key] = _vector(f"{name}.{key}", table[key], 2, "range") if key in table else (-math.inf, math.inf)
+    noise = None
+    if "noise_amplitude_m" in table or "noise_wavelength_m" in table:
+        noise = HeightNoise(
+            amplitude=_number(f"{name}.noise_amplitude_m", table.get("noise_amplitude_m", 0.0), "nonnegative"),
+            wavelength=_number(f"{name}.noise_wavelength_m", table.get("noise_wavelength_m", 1.0), "positive"),
+        )
+    patch_name = table["name"]
+    if not isinstance(patch_name, str) or not patch_name:
+        _fail(f"{name}.name", "must be a non-empty string")
+    try:
+        return Patch(
+            name=patch_name,
+            law=law,
+            x_range=ranges["x_range_m"],
+            y_range=ranges["y_range_m"],
+            height=_number(f"{name}.height_m", table.get("height_m", 0.0)),
+            slope=math.radians(_number(f"{name}.slope_deg", table.get("slope_deg", 0.0), "nonnegative")),
+            slope_azimuth=math.radians(_number(f"{name}.slope_azimuth_deg", table.get("slope_azimuth_deg", 0.0))),
+            noise=noise,
+        )
+    except ValueError as err:
+        if isinstance(err, ScenarioError):
+            raise
+        _fail(name, str(err))
+
+
+def _parse(data: dict, default_name: str, source: str) -> Scenario:
+    _keys("", data, _TOP, {"duration_s", "command", "terrain"})
+    name = data.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        _fail("name", "must be a non-empty string")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        _fail("description", "must be a string")
+    duration = _number("duration_s", data["duration_s"], "positive")
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        _fail("seed", f"must be a non-negative integer (got {seed!r})")
+    sensing = data.get("sensing", "ideal")
+    if sensing not in PRESETS:
+        _fail("sensing", f"must be one of {sorted(PRESETS)} (got {sensing!r})")
+
+    init = data.get("initial", {})
+    _keys("initial", init, _INITIAL)
+    apex = init.get("apex_height_m")
+    initial = InitialSpec(
+        apex_height=None if apex is None else _number("initial.apex_height_m", apex, "positive"),
+        position_xy=_vector("initial.position_xy_m", init.get("position_xy_m", [0.0, 0.0]), 2),
+        velocity=_vector("initial.velocity_mps", init.get("velocity_mps", [0.0, 0.0, 0.0]), 3),
+        rpy=tuple(math.radians(a) for a in _vector("initial.rpy_deg", init.get("rpy_deg", [0.0, 0.0, 0.0]), 3)),
+        omega=_vector("initial.omega_radps", init.get("omega_radps", [0.0, 0.0, 0.0]), 3),
+    )
+    for i, angle in enumerate(initial.rpy[:2]):
+        if abs(angle) >= math.radians(60):
+            _fail(f"initial.rpy_deg[{i}]", "roll and pitch must be below 60 deg (the fall threshold)")
+
+    cmd = data["command"]
+    _keys("command", cmd, _COMMAND, {"t_s", "v_x_mps", "v_y_mps"})
+    t = _numbers("command.t_s", cmd["t_s"])
+    v_x = _numbers("command.v_x_mps", cmd["v_x_mps"])
+    v_y = _numbers("command.v_y_mps", cmd["v_y_mps"])
+    if not (len(t) == len(v_x) == len(v_y)):
+        _fail("command", f"t_s, v_x_mps, v_y_mps must have equal lengths (got {len(t)}, {len(v_x)}, {len(v_y)})")
+    if t[0] != 0.0 or any(b <= a for a, b in zip(t, t[1:])):
+        _fail("command.t_s", f"must start at 0 and strictly increase (got {list(t)})")
+    h_des = cmd.get("h_des_m")
+    command = CommandSchedule(t, v_x, v_y, None if h_des is None else _number("command.h_des_m", h_des, "positive"))
+
+    terrain_list = data["terrain"]
+    if not isinstance(terrain_list, list) or not terrain_list:
+        _fail("terrain", "must be a non-empty array of tables ([[terrain]])")
+    patches = tuple(_parse_patch(f"terrain[{i}]", p) for i, p in enumerate(terrain_list))
+    try:
+        terrain = Terrain(patches)
+    except ValueError as err:
+        _fail("terrain", str(err))
+
+    pushes = []
+    push_list = data.get("push", [])
+    if not isinstance(push_list, list):
+        _fail("push", "must be an array of tables ([[push]])")
+    for i, table in enumerate(push_list):
+        name_i = f"push[{i}]"
+        _keys(name_i, table, _PUSH, {"start_s", "duration_s", "force_N"})
+        if ("point" in table) == ("point_m" in table):
+            _fail(name_i, "give exactly one of point (a name) or point_m (a body point)")
+        if "point" in table:
+            point = table["point"]
+            if point not in POINT_NAMES:
+                _fail(f"{name_i}.point", f"must be one of {POINT_NAMES} (got {point!r})")
+        else:
+            point = _vector(f"{name_i}.point_m", table["point_m"], 3)
+        start = _number(f"{name_i}.start_s", table["start_s"], "nonnegative")
+        duration_i = _number(f"{name_i}.duration_s", table["duration_s"], "positive")
+        if start >= duration:
+            _fail(f"{name_i}.start_s", f"must be before the end of the run ({duration} s)")
+        pushes.append(PushSpec(start, duration_i, _vector(f"{name_i}.force_N", table["force_N"], 3), point))
+
+    wind = None
+    if "wind" in data:
+        w = data["wind"]
+        _keys("wind", w, _WIND, {"mean_mps"})
+        wind = Wind(
+            mean=np.array(_vector("wind.mean_mps", w["mean_mps"], 3)),
+            gust_std=_number("wind.gust_std_mps", w.get("gust_std_mps", 0.0), "nonnegative"),
+            gust_time_constant=_number("wind.gust_time_constant_s", w.get("gust_time_constant_s", 1.0), "positive"),
+            drag_area=_number("wind.drag_area_m2", w.get("drag_area_m2", 0.05), "nonnegative"),
+        )
+    return Scenario(
+        name=name, description=description, duration=duration, seed=seed, sensing=sensing, initial=initial,
+        command=command, terrain=terrain, pushes=tuple(pushes), wind=wind, source_path=source,
+    )  # fmt: skip
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a packaged scenario by name (`indoor`, `outdoor`, `push`, `slope`) or a TOML file by path."""
+    if isinstance(name_or_path, Scenario):
+        return name_or_path
+    if not isinstance(name_or_path, (str, Path)):
+        raise TypeError(f"scenario must be a name or a path (got {type(name_or_path).__name__})")
+    text = str(name_or_path)
+    if text in SCENARIO_NAMES:
+        path = scenario_path(text)
+    else:
+        path = Path(text)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"scenario {text!r} is neither a packaged scenario ({', '.join(SCENARIO_NAMES)}) nor a file"
+            )
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"file {path}: not valid TOML ({err})") from None
+    return _parse(data, path.stem, str(path))
