@@ -13,7 +13,7 @@ from hopopt.fileio import write_json_atomically
 from hopopt.interface import Controller
 from hopopt.params import Params
 
-CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "nmpc", "nmpc-rti")
+CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "nmpc", "nmpc-full")  # "nmpc" runs one SQP step per solve (RTI)
 PLANTS = ("srb", "multibody")
 SENSING = ("ideal", "realistic")
 
@@ -28,15 +28,12 @@ def make_controller(name: str, params: Params, propellers_enabled: bool = True) 
         from hopopt.codegen.onboard import OnboardHFAController
 
         return OnboardHFAController(params, propellers_enabled=propellers_enabled)
-    if name == "mpc":
-        from hopopt.mpc import ConvexMPCController, load_settings
+    if name in ("mpc", "nmpc", "nmpc-full"):
+        if not propellers_enabled:
+            raise ValueError(f"--no-propellers is only supported by the HFA controllers (got {name!r})")
+        from hopopt.mpc import make_controller as make_baseline
 
-        return ConvexMPCController(params, load_settings(), propellers_enabled=propellers_enabled)
-    if name in ("nmpc", "nmpc-rti"):
-        from hopopt.mpc import NMPCController, load_settings
-
-        mode = "rti" if name == "nmpc-rti" else "full"
-        return NMPCController(params, load_settings(), mode=mode, propellers_enabled=propellers_enabled)
+        return make_baseline(name.replace("-", "_"), params)
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 
 

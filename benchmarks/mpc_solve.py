@@ -1,0 +1,148 @@
+"""Benchmark: solve time of the MPC baselines per control tick (convex MPC, NMPC full solve, NMPC RTI).
+
+Each baseline runs closed loop on the SRB plant (hopping in place from a small
+tilt, ideal sensing, the default settings of `configs/mpc.toml` with the late
+-solve check disabled so that timing cannot change the run), and the wall time
+of every solve is read from its diagnostics (`solve_time_us` on the ticks that
+solved; at 100 Hz that is every fifth 500 Hz tick plus the phase changes).
+Printed: the grid (steps per stance / flight, N per starting phase), the
+horizon lengths met, and per baseline the median and 99th percentile of the
+solve time and of the whole `step()` (every tick). With `--json PATH` the
+numbers are written as JSON with the keys `convex`, `nmpc_full`,
+`nmpc_rti`, each holding `median_ms`, `p99_ms` (per solve) and `horizon_s`
+(median horizon of the solves) plus the per-tick figures.
+
+Targets on the 2-core machine (horizon covering one full hop): convex MPC
+median <= 2 ms, NMPC RTI median <= 10 ms. The script reports, it does not
+assert.
+
+OpenBLAS is limited to one thread (`OPENBLAS_NUM_THREADS=1`, set before numpy
+is imported unless already set): on two shared cores its threads contend and
+make small dense products many times slower. Run as
+
+    python benchmarks/mpc_solve.py [--duration 2.0] [--json mpc_solve.json]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import platform  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from hopopt import params as hopopt_params  # noqa: E402
+from hopopt.mpc import make_controller  # noqa: E402
+from hopopt.mpc.settings import load_settings, with_overrides  # noqa: E402
+from hopopt.sim import simulate  # noqa: E402
+
+SCENARIO = """
+name = "benchmark_hop_in_place"
+description = "flat rigid floor, zero command, 4 / -3 deg initial roll / pitch"
+duration_s = 2.0
+seed = 0
+sensing = "ideal"
+
+[initial]
+position_xy_m = [0.0, 0.0]
+velocity_mps = [0.0, 0.0, 0.0]
+rpy_deg = [4.0, -3.0, 0.0]
+
+[command]
+t_s = [0.0]
+v_x_mps = [0.0]
+v_y_mps = [0.0]
+
+[[terrain]]
+name = "floor"
+law = "rigid"
+mu = 0.8
+"""
+
+VARIANTS = {"convex": "mpc", "nmpc_full": "nmpc_full", "nmpc_rti": "nmpc_rti"}
+
+
+def measure(key: str, params, settings, scenario: Path, duration: float) -> dict:
+    controller = make_controller(VARIANTS[key], params, settings)
+    result = simulate(params, str(scenario), controller, plant="srb", duration=duration, progress=False)
+    log = result.log
+    solved = log["diag_solved_this_tick"] > 0
+    solve_ms = log["diag_solve_time_us"][solved] / 1e3
+    tick_ms = log["controller_step_us"] / 1e3
+    horizon = log["diag_horizon_s"][solved]
+    status = log["diag_solver_status"][solved]
+    return {
+        "median_ms": float(np.median(solve_ms)),
+        "p99_ms": float(np.percentile(solve_ms, 99)),
+        "max_ms": float(np.max(solve_ms)),
+        "horizon_s": float(np.median(horizon)),
+        "horizon_min_s": float(np.min(horizon)),
+        "horizon_max_s": float(np.max(horizon)),
+        "solves": int(solved.sum()),
+        "solves_not_solved": int(np.sum(status != 0)),
+        "tick_median_ms": float(np.median(tick_ms)),
+        "tick_p99_ms": float(np.percentile(tick_ms, 99)),
+        "ticks_over_2ms": int(np.sum(tick_ms > 2.0)),
+        "ticks": int(len(tick_ms)),
+        "iterations_median": float(np.median(log["diag_solver_iterations"][solved])),
+        "fell": bool(result.fell),
+        "simulated_s": float(result.meta.get("simulated_s", duration)),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=2.0, help="simulated seconds per baseline (default 2)")
+    parser.add_argument("--only", default=",".join(VARIANTS), help="comma-separated subset of convex,nmpc_full,nmpc_rti")
+    parser.add_argument("--json", default=None, help="write the numbers to this JSON file")
+    args = parser.parse_args(argv)
+    keys = [k.strip() for k in args.only.split(",") if k.strip()]
+    unknown = [k for k in keys if k not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variant(s) {unknown}; choose from {list(VARIANTS)}")
+    params = hopopt_params.load()
+    settings = with_overrides(load_settings(), {"loop.solve_deadline_ms": math.inf})
+    sch = settings.schedule
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
+          f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
+    print(f"grid: {sch.stance_steps} steps per stance, {sch.flight_steps} per flight (split at the apex); "
+          f"N = {settings.horizon_steps(1)} from stance (S-F-S), {settings.horizon_steps(0)} from flight (F-S-F); "
+          f"solves at {settings.loop.solve_rate_hz:g} Hz in a {settings.loop.rate_hz:g} Hz loop")
+    print(f"NMPC: {settings.nmpc.transcription}, full = {settings.nmpc.full.solver} (tol {settings.nmpc.full.tolerance:g}), "
+          f"RTI = sqpmethod + {settings.nmpc.rti.qpsol}, {settings.nmpc.rti.iterations} SQP step")
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        scenario = Path(tmp) / "benchmark.toml"
+        scenario.write_text(SCENARIO)
+        for key in keys:
+            results[key] = measure(key, params, settings, scenario, args.duration)
+    header = f"{'baseline':<10} {'solves':>6} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'tick med':>9} {'tick p99':>9} {'>2ms':>6} {'horizon s (min-max)':>22} {'iters':>6}"
+    print(header)
+    print("-" * len(header))
+    for key, r in results.items():
+        print(f"{key:<10} {r['solves']:>6} {r['median_ms']:>10.3f} {r['p99_ms']:>8.3f} {r['max_ms']:>8.2f} "
+              f"{r['tick_median_ms']:>9.3f} {r['tick_p99_ms']:>9.3f} {r['ticks_over_2ms']:>6} "
+              f"{r['horizon_s']:>8.3f} ({r['horizon_min_s']:.3f}-{r['horizon_max_s']:.3f}) {r['iterations_median']:>6.0f}"
+              + ("  FELL" if r["fell"] else ""))  # fmt: skip
+    targets = {"convex": 2.0, "nmpc_rti": 10.0}
+    for key, target in targets.items():
+        if key in results:
+            verdict = "met" if results[key]["median_ms"] <= target else "MISSED"
+            print(f"target {key} median <= {target} ms: {verdict} ({results[key]['median_ms']:.3f} ms)")
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(results, indent=2) + "\n")
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

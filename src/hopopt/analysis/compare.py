@@ -1,0 +1,306 @@
+"""Comparison of controllers on identical runs: `compare.json`, `compare.md` and overlay figures.
+
+`compare_runs(results_by_controller, out_dir)` takes, for each controller
+name, the runs of that controller (one per seed, same scenario, plant and
+sensing for every controller; `SimResult`s of `hopopt.sim.simulate`, or
+`RunLog`s, or dicts `{"log": RunLog, "summary": dict}`) and writes into
+`out_dir`, each file atomically (written beside, then renamed):
+
+* `compare.json`: a list of rows, one per controller, with the keys of
+  `ROW_KEYS` (units in the names);
+* `compare.md`: the same table in Markdown;
+* `attitude.png`, `velocity.png`: roll/pitch and horizontal velocity (with
+  the command) of the first run of every controller, overlaid.
+
+Every number is measured from the logs of these runs (plant truth for the
+motion, the controller's own wall-clock time for the compute figures):
+
+* `runs`, `runs_survived` (no fall), `hops` (total over the runs, plant
+  touchdowns after a flight, `hopopt.analysis.metrics`), `hops_per_run`;
+* `roll_range_deg`, `pitch_range_deg` ([min, max] over all runs),
+  `roll_rms_deg`, `pitch_rms_deg` (RMS over every tick of every run);
+* `vel_rmse_mps`: RMS of |v_xy - v_xy_des| over every tick;
+* `peak_compression_mm`: largest l0 - l in contact over the runs;
+* rotor energy: `thrust_impulse_Ns` = integral of sum_i t_i dt (applied
+  thrust), and `rotor_induced_energy_J` = integral of sum_i t_i^1.5 /
+  sqrt(2 rho_air A) dt, the ideal induced power of momentum theory, with an
+  assumed disk radius `rotor_radius_m` (default 0.0635 m, a 5-inch propeller;
+  the paper gives none) and rho_air = 1.225 kg/m^3; both are totals over the
+  runs divided by the number of runs (per run);
+* `leg_work_J`: integral of sum_i max(tau_i qd_i, 0) dt, positive mechanical
+  work of the hip motors (applied torque, true joint rate), per run;
+* `compute_us_median`, `compute_us_p99`: wall time of `controller.step` over
+  every tick; `deadline_misses` (ticks above the paper's 2 ms period,
+  `DEADLINE_US`) and `deadline_miss_fraction`;
+* `solve_us_median`, `solve_us_p99`: the MPCs' own solve times on the ticks
+  they solved (`diag_solve_time_us` where `diag_solved_this_tick`), None for
+  a controller without them;
+* `fallbacks`: ticks whose diagnostics flag a fallback, over all runs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from hopopt.analysis.metrics import hop_touchdowns
+from hopopt.sim.log import RunLog
+
+__all__ = ["compare_runs", "ROW_KEYS", "DEADLINE_US", "row_for_runs", "markdown_table"]
+
+DEADLINE_US = 2000.0  # the paper's 500 Hz period
+AIR_DENSITY = 1.225  # kg/m^3
+
+ROW_KEYS = (
+    "controller", "runs", "runs_survived", "hops", "hops_per_run",
+    "roll_range_deg", "pitch_range_deg", "roll_rms_deg", "pitch_rms_deg", "vel_rmse_mps",
+    "peak_compression_mm", "thrust_impulse_Ns", "rotor_induced_energy_J", "leg_work_J",
+    "compute_us_median", "compute_us_p99", "deadline_misses", "deadline_miss_fraction",
+    "solve_us_median", "solve_us_p99", "fallbacks", "fall_reasons", "scenario", "plant", "sensing", "seeds",
+)  # fmt: skip
+
+
+def _log_of(run) -> RunLog:
+    if isinstance(run, RunLog):
+        return run
+    if isinstance(run, dict) and isinstance(run.get("log"), RunLog):
+        return run["log"]
+    log = getattr(run, "log", None)
+    if isinstance(log, RunLog):
+        return log
+    raise TypeError(f"a run must be a SimResult, a RunLog or a dict with a 'log' RunLog (got {type(run).__name__})")
+
+
+def _integral(t: np.ndarray, y: np.ndarray) -> float:
+    """Zero-order-hold integral of per-tick values (the simulator holds each tick's actuation)."""
+    if len(t) < 2:
+        return 0.0
+    dt = np.diff(t)
+    dt = np.append(dt, dt[-1])
+    return float(np.sum(y * dt))
+
+
+def _none_if_nan(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) -> dict:
+    """One row of the comparison from a controller's run logs (see the module docstring)."""
+    if not logs:
+        raise ValueError(f"controller {name!r}: no runs")
+    disk_area = math.pi * rotor_radius_m**2
+    roll_all, pitch_all, verr_all, step_all, solve_all = [], [], [], [], []
+    hops = survived = fallbacks = 0
+    compression = -math.inf
+    thrust_impulse = induced = leg_work = 0.0
+    roll_min = pitch_min = math.inf
+    roll_max = pitch_max = -math.inf
+    reasons = []
+    for log in logs:
+        meta = log.meta
+        l0 = float(meta.get("l0", math.nan))
+        t = log["t"]
+        roll = np.degrees(log["roll"])
+        pitch = np.degrees(log["pitch"])
+        roll_all.append(roll)
+        pitch_all.append(pitch)
+        if len(t):
+            roll_min, roll_max = min(roll_min, roll.min()), max(roll_max, roll.max())
+            pitch_min, pitch_max = min(pitch_min, pitch.min()), max(pitch_max, pitch.max())
+        verr_all.append(np.linalg.norm(log["v"][:, 0:2] - log["cmd_v_xy"], axis=1))
+        step_all.append(log["controller_step_us"])
+        if "diag_solve_time_us" in log and "diag_solved_this_tick" in log:
+            solved = log["diag_solved_this_tick"] > 0
+            solve_all.append(log["diag_solve_time_us"][solved])
+        fell = bool(meta.get("fell", False))
+        survived += not fell
+        if fell:
+            reasons.append(str(meta.get("fall_reason")))
+        hops += len(hop_touchdowns(log))
+        contact = log["contact_mode"] != 0
+        if contact.any() and math.isfinite(l0):
+            compression = max(compression, float(np.max(l0 - log["leg_length"][contact])) * 1e3)
+        thrust = np.clip(log["thrust_applied"], 0.0, None)
+        thrust_impulse += _integral(t, thrust.sum(axis=1))
+        induced += _integral(t, (thrust**1.5).sum(axis=1) / math.sqrt(2.0 * AIR_DENSITY * disk_area))
+        power = log["tau_applied"] * log["qd"]
+        leg_work += _integral(t, np.clip(power, 0.0, None).sum(axis=1))
+        if "diag_fallback" in log:
+            fallbacks += int(np.sum(log["diag_fallback"] > 0))
+    n = len(logs)
+    roll_cat = np.concatenate(roll_all)
+    pitch_cat = np.concatenate(pitch_all)
+    verr = np.concatenate(verr_all)
+    steps = np.concatenate(step_all)
+    solves = np.concatenate(solve_all) if solve_all else np.zeros(0)
+    misses = int(np.sum(steps > DEADLINE_US))
+    first = logs[0].meta
+    return {
+        "controller": name,
+        "runs": n,
+        "runs_survived": survived,
+        "hops": hops,
+        "hops_per_run": hops / n,
+        "roll_range_deg": [float(roll_min), float(roll_max)] if roll_cat.size else None,
+        "pitch_range_deg": [float(pitch_min), float(pitch_max)] if pitch_cat.size else None,
+        "roll_rms_deg": float(np.sqrt(np.mean(roll_cat**2))) if roll_cat.size else None,
+        "pitch_rms_deg": float(np.sqrt(np.mean(pitch_cat**2))) if pitch_cat.size else None,
+        "vel_rmse_mps": float(np.sqrt(np.mean(verr**2))) if verr.size else None,
+        "peak_compression_mm": _none_if_nan(compression) if math.isfinite(compression) else 0.0,
+        "thrust_impulse_Ns": thrust_impulse / n,
+        "rotor_induced_energy_J": induced / n,
+        "rotor_radius_m": rotor_radius_m,
+        "leg_work_J": leg_work / n,
+        "compute_us_median": float(np.median(steps)) if steps.size else None,
+        "compute_us_p99": float(np.percentile(steps, 99)) if steps.size else None,
+        "deadline_misses": misses,
+        "deadline_miss_fraction": misses / steps.size if steps.size else None,
+        "solve_us_median": float(np.median(solves)) if solves.size else None,
+        "solve_us_p99": float(np.percentile(solves, 99)) if solves.size else None,
+        "fallbacks": fallbacks,
+        "fall_reasons": reasons,
+        "scenario": first.get("scenario"),
+        "plant": first.get("plant"),
+        "sensing": first.get("sensing"),
+        "seeds": [log.meta.get("seed") for log in logs],
+    }
+
+
+def _fmt(value, digits: int = 2) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, list):
+        return "[" + ", ".join(_fmt(v, digits) for v in value) + "]"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """The comparison as a Markdown table (one row per controller)."""
+    columns = [
+        ("controller", "controller", 0), ("survived", "runs_survived", 0), ("runs", "runs", 0), ("hops", "hops", 0),
+        ("roll range (deg)", "roll_range_deg", 1), ("roll RMS (deg)", "roll_rms_deg", 2),
+        ("pitch range (deg)", "pitch_range_deg", 1), ("pitch RMS (deg)", "pitch_rms_deg", 2),
+        ("vel RMSE (m/s)", "vel_rmse_mps", 3), ("peak compr. (mm)", "peak_compression_mm", 1),
+        ("thrust impulse / run (N s)", "thrust_impulse_Ns", 1), ("rotor induced energy / run (J)", "rotor_induced_energy_J", 1),
+        ("leg work / run (J)", "leg_work_J", 1), ("compute median (us)", "compute_us_median", 0),
+        ("compute p99 (us)", "compute_us_p99", 0), ("misses > 2 ms", "deadline_misses", 0),
+        ("solve median (us)", "solve_us_median", 0), ("solve p99 (us)", "solve_us_p99", 0), ("fallbacks", "fallbacks", 0),
+    ]  # fmt: skip
+    lines = ["| " + " | ".join(c[0] for c in columns) + " |", "|" + "---|" * len(columns)]
+    for row in rows:
+        lines.append("| " + " | ".join(_fmt(row.get(key), digits) for _, key, digits in columns) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(descriptor, "wb") as stream:
+            stream.write(data)
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
+
+
+def _overlay(logs_by_name: dict[str, RunLog], out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    paths = []
+    panels = {
+        "attitude": [("roll", "roll (deg)", np.degrees), ("pitch", "pitch (deg)", np.degrees)],
+        "velocity": [("v_x", "v_x (m/s)", None), ("v_y", "v_y (m/s)", None)],
+    }
+    for figure_name, rows in panels.items():
+        fig, axes = plt.subplots(len(rows), 1, figsize=(9, 5), sharex=True)
+        for ax, (signal, label, transform) in zip(axes, rows):
+            for name, log in logs_by_name.items():
+                y = log[signal]
+                ax.plot(log["t"], transform(y) if transform else y, label=name, linewidth=1.0)
+            if figure_name == "velocity":
+                # The command of the longest run (a run that fell stops early).
+                longest = max(logs_by_name.values(), key=len)
+                command = longest["cmd_v_x" if signal == "v_x" else "cmd_v_y"]
+                ax.plot(longest["t"], command, "k--", linewidth=0.8, label="command")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        axes[0].legend(loc="upper right", fontsize=8, ncol=len(logs_by_name) + 1)
+        axes[-1].set_xlabel("t (s)")
+        first = next(iter(logs_by_name.values())).meta
+        fig.suptitle(f"{figure_name}: {first.get('scenario')} / {first.get('plant')} / seed {first.get('seed')}")
+        fig.tight_layout()
+        path = out_dir / f"{figure_name}.png"
+        descriptor, temporary = tempfile.mkstemp(prefix=f".{figure_name}.", suffix=".png", dir=out_dir)
+        os.close(descriptor)
+        try:
+            fig.savefig(temporary, dpi=120)
+            os.replace(temporary, path)
+        finally:
+            plt.close(fig)
+            if os.path.exists(temporary):
+                os.unlink(temporary)
+        paths.append(path)
+    return paths
+
+
+def compare_runs(results_by_controller: dict, out_dir: str | Path, rotor_radius_m: float = 0.0635) -> list[dict]:
+    """Write compare.json, compare.md, attitude.png and velocity.png into out_dir; return the rows.
+
+    results_by_controller: {controller name: [run, ...]} in the order the
+    table should list them; every run of every controller must share the
+    scenario, plant and sensing (checked), and each controller must have the
+    same seeds (checked), so the comparison is on identical conditions.
+    """
+    if not isinstance(results_by_controller, dict) or not results_by_controller:
+        raise ValueError("results_by_controller must be a non-empty dict {controller name: [runs]}")
+    if not (isinstance(rotor_radius_m, (int, float)) and math.isfinite(rotor_radius_m) and rotor_radius_m > 0):
+        raise ValueError(f"rotor_radius_m must be a positive number (got {rotor_radius_m!r})")
+    logs_by_name: dict[str, list[RunLog]] = {}
+    for name, runs in results_by_controller.items():
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"controller names must be non-empty strings (got {name!r})")
+        if isinstance(runs, (RunLog, dict)) or not hasattr(runs, "__iter__"):
+            raise TypeError(f"controller {name!r}: expected a list of runs (got {type(runs).__name__})")
+        logs = [_log_of(run) for run in runs]
+        if not logs:
+            raise ValueError(f"controller {name!r}: no runs")
+        logs_by_name[name] = logs
+    reference = None
+    for name, logs in logs_by_name.items():
+        for log in logs:
+            key = tuple(log.meta.get(k) for k in ("scenario", "plant", "sensing"))
+            if reference is None:
+                reference = key
+            elif key != reference:
+                raise ValueError(
+                    f"controller {name!r}: run (scenario, plant, sensing) = {key} differs from {reference}; "
+                    "compare identical conditions only"
+                )
+    seeds = {name: sorted(log.meta.get("seed") for log in logs) for name, logs in logs_by_name.items()}
+    if len({tuple(s) for s in seeds.values()}) > 1:
+        raise ValueError(f"controllers were run on different seeds: {seeds}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [row_for_runs(name, logs, rotor_radius_m) for name, logs in logs_by_name.items()]
+    _atomic_write(out / "compare.json", (json.dumps(rows, indent=2) + "\n").encode())
+    header = (
+        f"# Controller comparison: {reference[0]} / {reference[1]} plant / {reference[2]} sensing, "
+        f"seeds {seeds[next(iter(seeds))]}\n\n"
+        "Every figure is measured in these runs (`hopopt.analysis.compare`). Rotor energy: thrust impulse and the "
+        f"ideal induced energy of momentum theory with an assumed {rotor_radius_m} m disk radius. Compute time: "
+        "wall time of `controller.step` on this machine; misses: ticks above the paper's 2 ms period.\n\n"
+    )
+    _atomic_write(out / "compare.md", (header + markdown_table(rows)).encode())
+    _overlay({name: logs[0] for name, logs in logs_by_name.items()}, out)
+    return rows

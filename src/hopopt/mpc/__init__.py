@@ -1,0 +1,45 @@
+"""SRB-MPC and NMPC baselines with the same `Controller` interface as the HFA (the paper's future work).
+
+* `ConvexMPCController(params, settings)`: the SRB linearized along the
+  predicted reference, one ProxSuite QP per solve (`hopopt.mpc.convex`);
+* `NMPCController(params, settings, mode="full" | "rti")`: the nonlinear SRB,
+  multiple shooting, CasADi NLP (`hopopt.mpc.nmpc`);
+* both over the predicted contact schedule of `hopopt.mpc.schedule`, with
+  settings from `configs/mpc.toml` (`hopopt.mpc.settings.load_settings`).
+
+Leg and rotors share one optimization (no hierarchy): the coupled alternative
+the paper's HFA is contrasted with.
+"""
+
+from hopopt.mpc.convex import DIAGNOSTIC_KEYS, ConvexMPCController, ConvexSRBMPC, MPCControllerBase, SolverStatus
+from hopopt.mpc.nmpc import NMPC, NMPCController
+from hopopt.mpc.schedule import ContactSchedule, SchedulePredictor
+from hopopt.mpc.settings import MPCSettings, SettingsError, load_settings, with_overrides
+
+__all__ = [
+    "ConvexMPCController",
+    "NMPCController",
+    "ConvexSRBMPC",
+    "NMPC",
+    "MPCControllerBase",
+    "SolverStatus",
+    "DIAGNOSTIC_KEYS",
+    "ContactSchedule",
+    "SchedulePredictor",
+    "MPCSettings",
+    "SettingsError",
+    "load_settings",
+    "with_overrides",
+    "make_controller",
+]
+
+
+def make_controller(name: str, params, settings: MPCSettings | None = None):
+    """The baseline called `name`: "mpc" (convex), "nmpc" / "nmpc_rti" (RTI) or "nmpc_full" (full solves)."""
+    if name == "mpc":
+        return ConvexMPCController(params, settings)
+    if name in ("nmpc", "nmpc_rti"):
+        return NMPCController(params, settings, mode="rti")
+    if name == "nmpc_full":
+        return NMPCController(params, settings, mode="full")
+    raise ValueError(f"unknown MPC baseline {name!r}; expected one of 'mpc', 'nmpc', 'nmpc_rti', 'nmpc_full'")

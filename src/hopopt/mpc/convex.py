@@ -1,0 +1,1126 @@
+"""Convex SRB-MPC baseline: the SRB linearized along the predicted reference, one ProxSuite QP per solve.
+
+This is the *coupled* alternative the paper argues against (`eq:stance_force_qp`
+and `eq:prop_residual_lsq` are a hierarchy; here leg and rotors share one
+optimization): contact force and rotor thrusts of every step of the horizon
+are decided together and the first step is applied directly.
+
+Problem (shared with the NMPC, built by `build_problem`):
+
+* **Grid and schedule**: `hopopt.mpc.schedule` (three predicted phases,
+  `schedule.stance_steps` intervals per stance and `flight_steps` per flight,
+  N = 22 from stance and 20 from flight by default; phase boundaries on nodes).
+* **Dynamics**: `SRBModel` (`eq:srb_wrench`, `eq:srb_trans`, `eq:srb_rot`, no
+  propeller drag, as in the paper), linearized about the reference of
+  `build_reference` at each interval (in the style of convex MPC for legged
+  robots): error state x = (dp, dv, dtheta, domega) (R = R_ref exp(dtheta)),
+  x_{k+1} = A_k x_k + B_k (u_k - u_ref_k) + d_k, with the defect d_k of the
+  nonlinear RKMK4 `srb_step` from the reference (the reference need not be
+  dynamically consistent). (A_k, B_k) is the exact zero-order-hold
+  discretization of `srb_linearization` by default, or the Jacobian of
+  `srb_step` itself (`convex.discretization`, see `ConvexSRBMPC`). The moment
+  arm r_c is the reference one (CoM to the predicted stance foot), a
+  parameter of the linearization.
+* **Decision variables**: the contact force f_c (3,) N in W (on the body) in
+  every predicted stance interval and the rotor thrusts t (3,) N in every
+  interval; f_c is identically zero in predicted flight (no variable), so each
+  horizon layout has a fixed size (114 variables from stance, 84 from flight).
+* **Constraints** (per interval, inputs only): unilateral contact
+  f_z >= f_z_min; the friction disk as an inscribed polygon of
+  `constraints.friction_polygon_sides` sides (radius lost 1 - cos(pi / n),
+  7.6 % for 8), about the world vertical (the controller knows no terrain
+  normal); hip torques |J^T R^T f_c|_inf <= tau_max through the 3-RSR Jacobian
+  at the predicted foot position (`eq:leg_mapping`; for the first interval
+  the measured q and R, so the applied torque satisfies it to the QP
+  tolerance); thrust bounds thrust_min <= t_i <= t_max; the collective limit
+  sum t_i <= T_max when it can bind (3 t_max > T_max; with Table I's numbers,
+  30 N < 30.17 N, it cannot and is left out).
+* **Cost** (named terms, weights in `[weights]` of `configs/mpc.toml`):
+  attitude (roll/pitch of dtheta), angular_velocity, yaw_rate, velocity
+  (horizontal, against the command), height and vertical_velocity (against the
+  vertical template), apex_height (at each predicted apex, against h_des),
+  liftoff_height (at each predicted liftoff, the leg-at-l0 height: keeps the
+  plan consistent with the schedule), effort (force_horizontal,
+  force_vertical against the template force, thrust against T_base / 3);
+  state weights at the last node scaled by terminal_factor.
+
+The QP is condensed (states eliminated by the linear recursion), dense, its
+variables scaled (forces in units of m g), solved by ProxSuite's dense backend
+with box constraints; one workspace per horizon layout, allocated once and
+warm-started from its previous solution. Tolerances: `convex.eps_abs`
+(default 1e-6, in the scaled variables) and `convex.eps_rel` (0).
+
+`ConvexMPCController` wraps it into the `Controller` protocol; the sampled
+loop, the phase machine, flight foot placement and fallbacks are in
+`MPCControllerBase`, shared with the NMPC.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import proxsuite
+
+from hopopt.hfa.fsm import Phase, PhaseMachine
+from hopopt.hfa.planner import HFAPlanner
+from hopopt.models._casadi import BufferedFunction
+from hopopt.interface import Actuation, Command, StateEstimate
+from hopopt.models import so3
+from hopopt.models.leg3rsr import Leg3RSR
+from hopopt.models.srb import SRBModel
+from hopopt.mpc.schedule import (
+    ContactSchedule,
+    HorizonReference,
+    ReferenceInputs,
+    SchedulePredictor,
+    build_reference,
+)
+from hopopt.mpc.settings import ConvexSolverSettings, MPCSettings
+from hopopt.params import Params
+
+__all__ = [
+    "SolverStatus",
+    "MPCProblem",
+    "MPCPlan",
+    "SolveResult",
+    "QPData",
+    "ConvexSRBMPC",
+    "zoh_discretize",
+    "MPCControllerBase",
+    "ConvexMPCController",
+    "build_problem",
+    "friction_polygon",
+    "horizon_linearization_function",
+    "DIAGNOSTIC_KEYS",
+]
+
+# Error-state layout (as `hopopt.models.srb.STATE_NAMES`).
+_P, _V, _TH, _W = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+NX, NU = 12, 6
+
+
+class SolverStatus:
+    """Integer status codes written to the diagnostics (`solver_status`)."""
+
+    NOT_SOLVED_THIS_TICK = -1
+    SOLVED = 0
+    MAX_ITER = 1
+    INFEASIBLE = 2
+    NON_FINITE = 3
+    ERROR = 4
+    NAMES = {-1: "held", 0: "solved", 1: "max_iter", 2: "infeasible", 3: "non_finite", 4: "error"}
+
+
+# --------------------------------------------------------------------------- #
+# Problem data shared by the convex MPC and the NMPC
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True)
+class MPCProblem:
+    """One solve's optimal control problem (same for both baselines).
+
+    State now: p0, v0 (3,) W; R0 (3, 3); omega0 (3,) B; phase (1 stance, 0
+    flight). schedule, reference: `hopopt.mpc.schedule`. Cost, per node
+    k = 0..N (node 0 is fixed, its weight unused): state_weights (N+1, 12) in
+    the error coordinates (dp, dv, dtheta, domega), with targets p_target,
+    v_target (N+1, 3) in W and omega_target (N+1, 3) in B (attitude target:
+    reference.R); input_weights (6,) with targets reference.f_c / thrusts.
+    Constraints per interval: u_lower, u_upper (N, 6) boxes (f_c = 0 in
+    flight); torque_rows (N, 3, 3): tau_m = torque_rows[k] @ f_c (= -J^T R^T),
+    |tau_m| <= tau_bound; friction_rows (n_sides, 3): friction_rows @ f_c <= 0
+    in stance; thrust_sum_max (N): sum t <= thrust_sum_max.
+    """
+
+    phase: int
+    p0: np.ndarray
+    v0: np.ndarray
+    R0: np.ndarray
+    omega0: np.ndarray
+    schedule: ContactSchedule
+    reference: HorizonReference
+    state_weights: np.ndarray
+    p_target: np.ndarray
+    v_target: np.ndarray
+    omega_target: np.ndarray
+    input_weights: np.ndarray
+    u_lower: np.ndarray
+    u_upper: np.ndarray
+    torque_rows: np.ndarray
+    tau_bound: float
+    friction_rows: np.ndarray
+    thrust_sum_max: float
+    h_des: float
+
+    @property
+    def N(self) -> int:
+        return self.schedule.N
+
+
+@dataclass(frozen=True)
+class MPCPlan:
+    """A solved plan: inputs per interval and predicted states per node, times absolute (s).
+
+    t_solve: time of the solve; t_nodes (N+1,) s after t_solve; stance (N,);
+    f_c (N, 3) N W; thrusts (N, 3) N; p, v (N+1, 3) W; R (N+1, 3, 3);
+    omega (N+1, 3) B (the model's prediction: linear for the convex MPC,
+    nonlinear for the NMPC).
+    """
+
+    t_solve: float
+    t_nodes: np.ndarray
+    stance: np.ndarray
+    f_c: np.ndarray
+    thrusts: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    R: np.ndarray
+    omega: np.ndarray
+
+    def index_at(self, t: float) -> int:
+        """Interval holding absolute time t (the last one after the horizon)."""
+        k = int(np.searchsorted(self.t_nodes, t - self.t_solve, side="right")) - 1
+        return min(max(k, 0), self.t_nodes.size - 2)
+
+    def inputs_at(self, t: float) -> np.ndarray:
+        """u = (f_c, t) (6,) of the interval holding absolute time t."""
+        k = self.index_at(t)
+        return np.concatenate([self.f_c[k], self.thrusts[k]])
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """Outcome of one solve: plan (None when no usable solution), status code, iterations, wall time (us), objective."""
+
+    plan: MPCPlan | None
+    status: int
+    iterations: int
+    solve_time_us: float
+    objective: float
+
+
+def friction_polygon(sides: int, mu: float) -> np.ndarray:
+    """(sides, 3) rows a_j with a_j @ f <= 0 <=> f inside the polygon inscribed in the disk |f_xy| <= mu f_z.
+
+    Edge j has outward normal angle (2j + 1) pi / sides and lies at distance
+    mu f_z cos(pi / sides) from the axis.
+    """
+    angles = (2 * np.arange(sides) + 1) * math.pi / sides
+    rows = np.column_stack([np.cos(angles), np.sin(angles), np.full(sides, -mu * math.cos(math.pi / sides))])
+    rows.setflags(write=False)
+    return rows
+
+
+def build_problem(
+    params: Params,
+    settings: MPCSettings,
+    schedule: ContactSchedule,
+    reference: HorizonReference,
+    phase: int,
+    estimate: StateEstimate,
+    J_now: np.ndarray,
+    J_pred: np.ndarray,
+    h_des: float,
+) -> MPCProblem:
+    """Assemble the costs and constraints of `MPCProblem` from the schedule and the reference.
+
+    J_now (3, 3): leg Jacobian at the measured q (body frame); J_pred
+    (N, 3, 3): leg Jacobians at the reference body-frame foot positions.
+    """
+    w = settings.weights
+    c = settings.constraints
+    limits = params.robot.limits
+    N = schedule.N
+    W = np.zeros((N + 1, NX))
+    W[:, 2] = w.height
+    W[:, 3:5] = w.velocity
+    W[:, 5] = w.vertical_velocity
+    W[:, 6:8] = w.attitude
+    W[:, 9:11] = w.angular_velocity
+    W[:, 11] = w.yaw_rate
+    z_target = reference.p[:, 2].copy()
+    # Apex and liftoff heights: extra weight on p_z at those nodes; the weighted
+    # mean of the targets (same minimizer up to a constant).
+    for nodes, targets, weight in (
+        (schedule.apex_nodes, reference.apex_z_target, w.apex_height),
+        (schedule.liftoff_nodes, reference.liftoff_z_target, w.liftoff_height),
+    ):
+        for k, target in zip(nodes, targets):
+            total = W[k, 2] + weight
+            if total > 0:
+                z_target[k] = (W[k, 2] * z_target[k] + weight * target) / total
+            W[k, 2] = total
+    W[N] *= w.terminal_factor
+    W[0] = 0.0
+    p_target = reference.p.copy()
+    p_target[:, 2] = z_target
+    v_target = reference.v.copy()
+    v_target[:, :2] = reference.v_xy_target
+    omega_target = reference.omega.copy()
+    omega_target[:, :2] = 0.0
+    input_weights = np.array([w.force_horizontal, w.force_horizontal, w.force_vertical, w.thrust, w.thrust, w.thrust])
+
+    mu = c.mu if c.mu > 0 else limits.mu
+    stance = schedule.stance
+    # f_x, f_y are bounded by the friction rows only; f_z's cap is far above what
+    # the torque rows allow (it only keeps the box finite).
+    big = np.inf
+    f_z_cap = 50.0 * params.robot.weight
+    u_lower = np.zeros((N, NU))
+    u_upper = np.zeros((N, NU))
+    u_lower[stance, 0:2] = -big
+    u_upper[stance, 0:2] = big
+    u_lower[stance, 2] = c.f_z_min
+    u_upper[stance, 2] = f_z_cap
+    u_lower[:, 3:6] = c.thrust_min
+    u_upper[:, 3:6] = limits.t_max
+    # tau_m = -J^T R^T f_c (eq:leg_mapping); interval 0 with the measured q and R.
+    torque_rows = -np.einsum("kji,klj->kil", J_pred, reference.R[:N])
+    if phase == Phase.STANCE:
+        torque_rows[0] = -J_now.T @ estimate.R.T
+    torque_rows[~stance] = 0.0
+    return MPCProblem(
+        phase=int(phase),
+        p0=estimate.p, v0=estimate.v, R0=estimate.R, omega0=estimate.omega,
+        schedule=schedule, reference=reference, state_weights=W,
+        p_target=p_target, v_target=v_target, omega_target=omega_target,
+        input_weights=input_weights, u_lower=u_lower, u_upper=u_upper,
+        torque_rows=torque_rows, tau_bound=c.torque_margin * limits.tau_max,
+        friction_rows=friction_polygon(c.friction_polygon_sides, mu),
+        thrust_sum_max=limits.T_max, h_des=h_des,
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------- #
+# CasADi pieces of the convex MPC
+# --------------------------------------------------------------------------- #
+
+
+def horizon_linearization_function(model: SRBModel, N: int, exact: bool = False) -> ca.Function:
+    """`mpc_horizon_linearization`: linearization and defects of the SRB at N reference intervals, one call.
+
+    Inputs, stacked horizontally over k: p, v, omega, f_c, t, r_c (3, N); R
+    (3, 3N); dt (1, N); and the next reference nodes p_next, v_next,
+    omega_next (3, N), R_next (3, 3N). Outputs A (12, 12N), B (12, 6N): with
+    `exact`, the Jacobians of `srb_step` (discrete); otherwise the continuous
+    `srb_linearization` at node k (to be discretized, `zoh_discretize`). d
+    (12, N): the nonlinear `srb_step` from reference node k with the
+    reference input, in the error coordinates of node k+1 (rotation part
+    log(R_next^T R_step)).
+    """
+    step = model.functions["srb_step"]
+    lin = model.functions["srb_step_linearization" if exact else "srb_linearization"]
+    p, v, omega, f_c, t, r_c = (ca.SX.sym(n, 3) for n in ("p", "v", "omega", "f_c", "t", "r_c"))
+    R = ca.SX.sym("R", 3, 3)
+    dt = ca.SX.sym("dt")
+    p1, v1, omega1 = (ca.SX.sym(n, 3) for n in ("p_next", "v_next", "omega_next"))
+    R1 = ca.SX.sym("R_next", 3, 3)
+    A, B = lin(p, v, R, omega, f_c, t, r_c, dt) if exact else lin(p, v, R, omega, f_c, t, r_c)
+    p_s, v_s, R_s, omega_s = step(p, v, R, omega, f_c, t, r_c, dt)
+    d = ca.vertcat(p_s - p1, v_s - v1, so3.log_sx(R1.T @ R_s), omega_s - omega1)
+    names = ["p", "v", "R", "omega", "f_c", "t", "r_c", "dt", "p_next", "v_next", "R_next", "omega_next"]
+    single = ca.Function(
+        "mpc_interval_linearization",
+        [p, v, R, omega, f_c, t, r_c, dt, p1, v1, R1, omega1],
+        [ca.densify(A), ca.densify(B), ca.densify(d)],
+        names,
+        ["A", "B", "d"],
+        {"cse": True},
+    )
+    # A serial map of the single-interval Function: evaluated in a loop, not inlined N times.
+    mapped = single.map(N, "serial")
+    args = mapped.mx_in()
+    # Expanded to one SX Function: no MX call overhead per evaluation, C-exportable as is.
+    return ca.Function("mpc_horizon_linearization", args, mapped.call(args), names, ["A", "B", "d"]).expand()
+
+
+def leg_jacobians_function(leg: Leg3RSR, N: int) -> ca.Function:
+    """`mpc_leg_jacobians(p_foot (3, N)) -> J (3, 3N), reach_margin (1, N)`: J(IK(p_foot)) at N body-frame foot positions.
+
+    Out-of-reach feet get the IK's clamped angles (finite), with a negative margin.
+    """
+    p = ca.SX.sym("p_foot", 3)
+    q, margin = leg.ik_sx(p)
+    q_sym = ca.SX.sym("q", 3)
+    J = ca.substitute(leg.jacobian_sx(q_sym), q_sym, q)
+    single = ca.Function(
+        "mpc_leg_jacobian", [p], [ca.densify(J), ca.densify(margin)], ["p_foot"], ["J", "reach_margin"], {"cse": True}
+    )
+    mapped = single.map(N, "serial")
+    args = mapped.mx_in()
+    return ca.Function("mpc_leg_jacobians", args, mapped.call(args), ["p_foot"], ["J", "reach_margin"]).expand()
+
+
+def _hstack3(M: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) -> (3, 3K) horizontal stack."""
+    return M.transpose(1, 0, 2).reshape(3, -1)
+
+
+# --------------------------------------------------------------------------- #
+# The convex MPC
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True)
+class QPData:
+    """One QP as passed to ProxSuite: min 1/2 x^T H x + g^T x, l <= C x <= u, l_box <= x <= u_box; u_qp = scale * x."""
+
+    H: np.ndarray
+    g: np.ndarray
+    C: np.ndarray
+    l: np.ndarray
+    u: np.ndarray
+    l_box: np.ndarray
+    u_box: np.ndarray
+    scale: np.ndarray
+
+
+class _QPWorkspace:
+    """The ProxSuite QP and buffers of one horizon layout (one starting phase), allocated once.
+
+    Variable layout: for each interval k, f_c (3) if the interval is in
+    stance, then the thrusts (3). Inequality rows: for each stance interval,
+    the friction polygon (sides) and the hip torques (3); for every interval
+    the collective thrust (1) when 3 t_max > T_max (otherwise implied by the
+    per-rotor bounds and left out).
+    """
+
+    def __init__(self, stance: np.ndarray, n_sides: int, collective_rows: bool, solver: ConvexSolverSettings, force_scale: float):
+        self.stance = np.asarray(stance, dtype=bool)
+        self.N = N = self.stance.size
+        self.n_sides = n_sides
+        self.collective_rows = collective_rows
+        cols, sel, start = [], [], 0
+        for k in range(N):
+            mask = np.array([True] * 6) if self.stance[k] else np.array([False, False, False, True, True, True])
+            cols.append(np.arange(start, start + int(mask.sum())))
+            sel.append(mask)
+            start += int(mask.sum())
+        self.cols, self.sel = cols, sel
+        self.col_end = np.array([c[-1] + 1 for c in cols])
+        self.col_start = np.array([c[0] for c in cols])
+        # Columns of B feeding interval k's variables: all six in stance, the thrusts in flight.
+        self.b_cols = [slice(0, 6) if self.stance[k] else slice(3, 6) for k in range(N)]
+        self.n = start
+        self.diag = np.diag_indices(self.n)
+        # Full (N * 6) index of every QP variable, to scatter the solution back.
+        self.full_index = np.concatenate([NU * k + np.flatnonzero(sel[k]) for k in range(N)])
+        rows, r = [], 0
+        for k in range(N):
+            entry = {}
+            if self.stance[k]:
+                entry["friction"] = slice(r, r + n_sides)
+                entry["torque"] = slice(r + n_sides, r + n_sides + 3)
+                r += n_sides + 3
+            if collective_rows:
+                entry["collective"] = r
+                r += 1
+            rows.append(entry)
+        self.rows = rows
+        self.n_in = r
+        self.G = np.zeros((N + 1, NX, self.n))
+        self.L = np.zeros((N, NX, self.n))
+        self.res = np.zeros((N, NX))
+        # Node groups [first, last) for the blocked Hessian products (see `ConvexSRBMPC.condense`).
+        groups, first = [], 0
+        while first < N:
+            last = first + 1
+            while last < N and (last + 1 - first) * NX * self.col_end[last] ** 2 < 2**18:
+                last += 1
+            groups.append((first, last))
+            first = last
+        self.groups = groups
+        self.c = np.zeros((N + 1, NX))
+        self.H = np.zeros((self.n, self.n))
+        self.g = np.zeros(self.n)
+        self.C = np.zeros((self.n_in, self.n))
+        self.l = np.zeros(self.n_in)
+        self.u = np.zeros(self.n_in)
+        self._input_slot = np.concatenate([np.flatnonzero(sel[k]) for k in range(N)])
+        self.scale = np.where(self._input_slot < 3, force_scale, 1.0)
+        self.solver_settings = solver
+        self.initial_guess = {
+            "none": proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS,
+            "previous_result": proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT,
+            "shifted_plan": proxsuite.proxqp.InitialGuess.WARM_START,
+        }[solver.warm_start]
+        self.allocate()
+
+    def allocate(self) -> None:
+        """A new ProxSuite QP of this layout (at construction, and on a controller reset: a run
+        must not start from the previous run's solver state)."""
+        qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_in, True)
+        qp.settings.eps_abs = self.solver_settings.eps_abs
+        qp.settings.eps_rel = self.solver_settings.eps_rel
+        qp.settings.max_iter = self.solver_settings.max_iter
+        qp.settings.verbose = False
+        # The QP is feasible by construction (f_c = 0 and any thrust in its box meet
+        # every row) and strictly convex: ProxSuite's infeasibility tests (1e-4 by
+        # default) can only misfire, as they did on stiff stance problems; 1e-12
+        # keeps them from ending a solve early.
+        qp.settings.eps_primal_inf = 1e-12
+        qp.settings.eps_dual_inf = 1e-12
+        # The first solve of a new workspace has no previous result to start from.
+        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        self.qp = qp
+        self.initialized = False
+
+    def solved_once(self) -> None:
+        """After the first solve: switch to the configured warm start."""
+        self.qp.settings.initial_guess = self.initial_guess
+
+    def input_weight_index_map(self, weights: np.ndarray) -> np.ndarray:
+        """The (6,) input weights spread over the QP variables."""
+        return weights[self._input_slot]
+
+
+class ConvexSRBMPC:
+    """The condensed QP of the convex SRB-MPC for one parameter set and settings; owns its ProxSuite workspaces.
+
+    `solve(problem, warm=None, t_solve=0) -> SolveResult`. One ProxSuite dense
+    QP with box constraints per horizon layout (the horizon starting in
+    stance or in flight have different, fixed, variable counts), allocated in
+    the constructor and re-used; each solve updates its data and warm-starts
+    it (`convex.warm_start`: "previous_result" is ProxSuite's own previous
+    primal-dual solution, "shifted_plan" the previous plan's inputs at the new
+    intervals' times, "none" a cold start).
+
+    Discretization (`convex.discretization`): "zoh" takes the continuous
+    linearization `srb_linearization` at each reference node and discretizes
+    it exactly for a zero-order hold (matrix exponential of the augmented
+    system, Taylor series of order 5: A_c is nearly nilpotent (the chain
+    omega -> theta -> v -> p), the terms left out are below 1e-7); it differs
+    from the Jacobian of the nonlinear RKMK4 step by O(dt^2) per step (the
+    reference state moves within the step), about 0.3 % of the per-step
+    change (A_d - I, B_d) at the 7 ms stance steps (the defects d_k still come
+    from the nonlinear step). "exact" differentiates `srb_step` itself
+    (`srb_step_linearization`), exact to round-off but about 10x slower to
+    evaluate (17.6k CasADi operations per interval).
+    """
+
+    def __init__(self, params: Params, settings: MPCSettings):
+        if not isinstance(params, Params):
+            raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+        if not isinstance(settings, MPCSettings):
+            raise TypeError(f"settings must be MPCSettings (got {type(settings).__name__})")
+        self.params = params
+        self.settings = settings
+        self.model = SRBModel(params, propeller_drag=False)
+        limits = params.robot.limits
+        self.collective_rows = 3.0 * limits.t_max > limits.T_max
+        self.n_sides = settings.constraints.friction_polygon_sides
+        self.exact = settings.convex.discretization == "exact"
+        self._lin: dict[int, BufferedFunction] = {}
+        self._work: dict[int, _QPWorkspace] = {}
+        n_s, n_f = settings.schedule.stance_steps, settings.schedule.flight_steps
+        layouts = {
+            int(Phase.STANCE): [True] * n_s + [False] * n_f + [True] * n_s,
+            int(Phase.FLIGHT): [False] * n_f + [True] * n_s + [False] * n_f,
+        }
+        for phase, stance in layouts.items():
+            N = len(stance)
+            self._lin[phase] = BufferedFunction(horizon_linearization_function(self.model, N, exact=self.exact))
+            self._work[phase] = _QPWorkspace(
+                np.array(stance), self.n_sides, self.collective_rows, settings.convex, force_scale=params.robot.weight
+            )
+
+    def workspace(self, phase: int) -> _QPWorkspace:
+        return self._work[int(phase)]
+
+    def reset(self) -> None:
+        """Forget every warm start: the next solve of each layout starts from ProxSuite's init (runs are reproducible)."""
+        for ws in self._work.values():
+            ws.allocate()
+
+    # ------------------------------------------------------------------ #
+
+    def linearize(self, problem: MPCProblem):
+        """(A (N, 12, 12), B (N, 12, 6), d (N, 12)) along the problem's reference (discrete, one per interval)."""
+        ref, sch = problem.reference, problem.schedule
+        N = sch.N
+        out = self._lin[problem.phase](
+            ref.p[:N].T, ref.v[:N].T, _hstack3(ref.R[:N]), ref.omega[:N].T, ref.f_c.T, ref.thrusts.T, ref.r_c.T,
+            sch.dt[None, :], ref.p[1:].T, ref.v[1:].T, _hstack3(ref.R[1:]), ref.omega[1:].T,
+        )  # fmt: skip
+        A = np.asarray(out[0]).reshape(NX, N, NX).transpose(1, 0, 2)
+        B = np.asarray(out[1]).reshape(NX, N, NU).transpose(1, 0, 2)
+        d = np.asarray(out[2]).T.copy()
+        if not self.exact:
+            A, B = zoh_discretize(A, B, sch.dt, order=5)
+        # Series of the exp/log maps leave entries of order 1e-60 where a
+        # Jacobian is structurally zero; chained over the horizon they reach
+        # the subnormal range and slow the condensing a hundredfold. Flush them.
+        A = np.where(np.abs(A) < 1e-12, 0.0, A)
+        B = np.where(np.abs(B) < 1e-12, 0.0, B)
+        return A, B, d
+
+    def initial_error(self, problem: MPCProblem) -> np.ndarray:
+        """x0 (12,) of the estimate against reference node 0."""
+        ref = problem.reference
+        x0 = np.empty(NX)
+        x0[_P] = problem.p0 - ref.p[0]
+        x0[_V] = problem.v0 - ref.v[0]
+        x0[_TH] = so3.log(ref.R[0].T @ problem.R0)
+        x0[_W] = problem.omega0 - ref.omega[0]
+        return x0
+
+    def condense(self, problem: MPCProblem, A, B, d, x0):
+        """Condensed cost (H, g) over the QP variables: states eliminated by the linear recursion.
+
+        H = sum_k G_k^T W_k G_k + W_u, accumulated node by node (each product
+        only over the columns of the intervals before node k), which costs a
+        third of one dense product and keeps every BLAS call below OpenBLAS's
+        threading threshold (threads fighting over two shared cores give the
+        one big product a 99th percentile of milliseconds).
+        """
+        ws = self.workspace(problem.phase)
+        N = ws.N
+        ref = problem.reference
+        u_ref = np.concatenate([ref.f_c, ref.thrusts], axis=1)  # (N, 6)
+        G, c, H, g = ws.G, ws.c, ws.H, ws.g
+        G[1:] = 0.0
+        c[0] = x0
+        e = d - np.einsum("kij,kj->ki", B, u_ref)
+        sqrt_w = np.sqrt(problem.state_weights)
+        r = np.zeros((N + 1, NX))
+        r[:, _P] = problem.p_target - ref.p
+        r[:, _V] = problem.v_target - ref.v
+        r[:, _W] = problem.omega_target - ref.omega
+        # States of nodes 1..N as functions of the inputs, weighted: L_k = sqrt(W_k) G_k (12 x n,
+        # nonzero in the first col_end[k-1] columns), and the weighted constant residual.
+        L, res = ws.L, ws.res
+        for k in range(N):
+            m0, m1 = ws.col_start[k], ws.col_end[k]
+            Gk1 = G[k + 1]
+            if m0:
+                np.matmul(A[k], G[k, :, :m0], out=Gk1[:, :m0])
+            Gk1[:, m0:m1] = B[k][:, ws.b_cols[k]]
+            c[k + 1] = A[k] @ c[k] + e[k]
+        np.multiply(sqrt_w[1:, :, None], G[1:], out=L)
+        np.multiply(sqrt_w[1:], c[1:] - r[1:], out=res)
+        # H = sum_k L_k^T L_k in groups of nodes sized so that each product stays below
+        # OpenBLAS's threading threshold (rows * m^2 < 2^18).
+        H[:] = 0.0
+        for first, last in ws.groups:
+            m1 = ws.col_end[last - 1]
+            block = L[first:last, :, :m1].reshape(-1, m1)
+            H[:m1, :m1] += block.T @ block
+        g[:] = L.reshape(-1, ws.n).T @ res.reshape(-1)
+        H[ws.diag] += ws.input_weight_index_map(problem.input_weights)
+        g -= ws.input_weight_index_map(problem.input_weights) * u_ref.reshape(-1)[ws.full_index]
+        return H, g
+
+    def constraints(self, problem: MPCProblem):
+        """Inequality rows (C, l, u) and boxes (l_box, u_box) of the workspace layout."""
+        ws = self.workspace(problem.phase)
+        C, l, u = ws.C, ws.l, ws.u
+        for k in range(ws.N):
+            rows = ws.rows[k]
+            cols = ws.cols[k]
+            if "friction" in rows:
+                C[rows["friction"], cols[0] : cols[0] + 3] = problem.friction_rows
+                l[rows["friction"]] = -np.inf
+                u[rows["friction"]] = 0.0
+                C[rows["torque"], cols[0] : cols[0] + 3] = problem.torque_rows[k]
+                l[rows["torque"]] = -problem.tau_bound
+                u[rows["torque"]] = problem.tau_bound
+            if "collective" in rows:
+                C[rows["collective"], cols[-3:]] = 1.0
+                l[rows["collective"]] = -np.inf
+                u[rows["collective"]] = problem.thrust_sum_max
+        l_box = problem.u_lower.reshape(-1)[ws.full_index]
+        u_box = problem.u_upper.reshape(-1)[ws.full_index]
+        return C, l, u, l_box, u_box
+
+    def shifted_guess(self, problem: MPCProblem, warm: MPCPlan | None, t_solve: float) -> np.ndarray | None:
+        """The previous plan's inputs at the new intervals' mid-times (f_c from the reference where the phase differs)."""
+        if warm is None:
+            return None
+        sch, ref = problem.schedule, problem.reference
+        mids = t_solve + 0.5 * (sch.t_nodes[:-1] + sch.t_nodes[1:])
+        x = np.empty((sch.N, NU))
+        for k, t_mid in enumerate(mids):
+            j = warm.index_at(t_mid)
+            x[k, 3:] = warm.thrusts[j]
+            x[k, :3] = warm.f_c[j] if (sch.stance[k] and warm.stance[j]) else ref.f_c[k]
+        x = np.clip(x, problem.u_lower, problem.u_upper).reshape(-1)
+        return x[self.workspace(problem.phase).full_index]
+
+    def qp_data(self, problem: MPCProblem) -> QPData:
+        """The QP exactly as ProxSuite receives it: condensed, constrained, and scaled.
+
+        Variables are scaled to comparable magnitudes, contact forces in units
+        of the robot's weight m g and thrusts in N (u = scale * u_scaled):
+        unscaled, the Hessian's diagonal spans six decades and ProxSuite's Ruiz
+        equilibration can stall on (or misreport as infeasible) QPs that are
+        always feasible (f_c = 0 meets every row).
+        """
+        ws = self.workspace(problem.phase)
+        if not np.array_equal(problem.schedule.stance, ws.stance):
+            raise ValueError(f"problem layout (stance pattern {problem.schedule.stance.astype(int)}) does not match the workspace")
+        A, B, d = self.linearize(problem)
+        H, g = self.condense(problem, A, B, d, self.initial_error(problem))
+        C, l, u, l_box, u_box = self.constraints(problem)
+        sc = ws.scale
+        return QPData(
+            H=sc[:, None] * H * sc[None, :], g=sc * g, C=C * sc[None, :], l=l.copy(), u=u.copy(),
+            l_box=l_box / sc, u_box=u_box / sc, scale=sc,
+        )  # fmt: skip
+
+    def solve(self, problem: MPCProblem, warm: MPCPlan | None = None, t_solve: float = 0.0) -> SolveResult:
+        """Build and solve the QP; the plan's predicted states come from the linear model."""
+        start = time.perf_counter()
+        ws = self.workspace(problem.phase)
+        try:
+            data = self.qp_data(problem)
+            H, g, C, l, u, l_box, u_box = data.H, data.g, data.C, data.l, data.u, data.l_box, data.u_box
+            if not (np.isfinite(H).all() and np.isfinite(g).all() and np.isfinite(C).all()):
+                return SolveResult(None, SolverStatus.NON_FINITE, 0, (time.perf_counter() - start) * 1e6, math.nan)
+            if not ws.initialized:
+                ws.qp.init(H, g, None, None, C, l, u, l_box, u_box)
+                ws.initialized = True
+            else:
+                ws.qp.update(
+                    H=H, g=g, C=C, l=l, u=u, l_box=l_box, u_box=u_box,
+                    update_preconditioner=self.settings.convex.update_preconditioner,
+                )  # fmt: skip
+            guess = self.shifted_guess(problem, warm, t_solve) if self.settings.convex.warm_start == "shifted_plan" else None
+            if guess is not None:
+                guess = guess / ws.scale
+            if guess is not None:
+                ws.qp.solve(guess, None, None)
+            else:
+                ws.qp.solve()
+            ws.solved_once()
+            info = ws.qp.results.info
+            status = _proxsuite_status(info.status)
+            iterations = int(info.iter)
+            if status != SolverStatus.SOLVED and self.settings.convex.warm_start != "none":
+                # A warm start from a very different problem (the previous stance, a
+                # disturbance since) can stall ProxSuite; the QP is always feasible
+                # (f_c = 0 meets every row), so one cold retry is worth its time.
+                # A fresh workspace, not just a cold start or a re-init: a stalled run
+                # leaves ProxSuite state behind that init() does not clear (measured:
+                # the same QP fails there and solves in 30 iterations in a new object).
+                # The only allocation after construction, and only on a failure.
+                ws.allocate()
+                ws.qp.init(H, g, None, None, C, l, u, l_box, u_box)
+                ws.initialized = True
+                ws.qp.solve()
+                ws.solved_once()
+                info = ws.qp.results.info
+                status = _proxsuite_status(info.status)
+                iterations += int(info.iter)
+            U = ws.scale * np.array(ws.qp.results.x)
+        except (RuntimeError, np.linalg.LinAlgError):
+            return SolveResult(None, SolverStatus.ERROR, 0, (time.perf_counter() - start) * 1e6, math.nan)
+        if not np.isfinite(U).all():
+            status = SolverStatus.NON_FINITE
+        plan = self._plan(problem, U, t_solve) if status == SolverStatus.SOLVED else None
+        return SolveResult(plan, status, iterations, (time.perf_counter() - start) * 1e6, float(info.objValue))
+
+    def _plan(self, problem: MPCProblem, U: np.ndarray, t_solve: float) -> MPCPlan:
+        ws = self.workspace(problem.phase)
+        N = ws.N
+        full = np.zeros(N * NU)
+        full[ws.full_index] = U
+        Uk = full.reshape(N, NU)
+        X = (ws.G.reshape(-1, ws.n) @ U).reshape(N + 1, NX) + ws.c
+        ref = problem.reference
+        R = ref.R @ _exp_batch(X[:, _TH])
+        return MPCPlan(
+            t_solve=t_solve, t_nodes=problem.schedule.t_nodes, stance=problem.schedule.stance,
+            f_c=Uk[:, :3].copy(), thrusts=Uk[:, 3:].copy(),
+            p=ref.p + X[:, _P], v=ref.v + X[:, _V], R=R, omega=ref.omega + X[:, _W],
+        )  # fmt: skip
+
+
+def _exp_batch(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for K rotation vectors (K, 3) at once -> (K, 3, 3) (series below 1e-4 rad)."""
+    theta_sq = np.einsum("ki,ki->k", w, w)
+    theta = np.sqrt(theta_sq)
+    small = theta_sq < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1 - theta_sq / 6, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta_sq / 24, (1 - np.cos(safe)) / np.where(small, 1.0, theta_sq))
+    W = np.zeros((w.shape[0], 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
+
+
+def zoh_discretize(A_c: np.ndarray, B_c: np.ndarray, dt: np.ndarray, order: int = 8):
+    """Exact zero-order-hold discretization of (A_c (K, n, n), B_c (K, n, m)) over steps dt (K,), batched.
+
+    A_d = exp(A_c dt), B_d = int_0^dt exp(A_c s) ds B_c, both from the Taylor
+    series of the exponential to `order` (the truncation error is below
+    ||A_c dt||^(order+1) / (order+1)!, negligible for ||A_c dt|| < 1).
+    """
+    K, n, _ = A_c.shape
+    M = A_c * dt[:, None, None]
+    term = np.broadcast_to(np.eye(n), (K, n, n)).copy()
+    A_d = term.copy()
+    S = term.copy()  # sum_j M^j / (j + 1)!
+    for j in range(1, order + 1):
+        term = term @ M / j
+        A_d += term
+        S += term / (j + 1)
+    return A_d, (S * dt[:, None, None]) @ B_c
+
+
+def _proxsuite_status(status) -> int:
+    out = proxsuite.proxqp.QPSolverOutput
+    if status == out.PROXQP_SOLVED:
+        return SolverStatus.SOLVED
+    if status == out.PROXQP_MAX_ITER_REACHED:
+        return SolverStatus.MAX_ITER
+    if status in (out.PROXQP_PRIMAL_INFEASIBLE, out.PROXQP_DUAL_INFEASIBLE, out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE):
+        return SolverStatus.INFEASIBLE
+    return SolverStatus.ERROR
+
+
+# --------------------------------------------------------------------------- #
+# The sampled-data controller shared by both baselines
+# --------------------------------------------------------------------------- #
+
+# Keys of `Actuation.diagnostics`, identical on every tick.
+DIAGNOSTIC_KEYS = (
+    "phase", "solved_this_tick", "solve_time_us", "build_time_us", "solver_time_us", "solver_iterations",
+    "solver_status", "objective",
+    "fallback", "fallbacks_total", "late_solve", "late_solves_total", "failed_solves_total", "solves_total",
+    "compute_time_us", "tick_deadline_miss", "tick_deadline_misses_total",
+    "f_c_cmd", "tau_des", "thrust_cmd", "torque_saturated", "horizon_s", "n_stance_steps",
+    "time_to_phase_end_s", "predicted_apex_height", "ground_height", "plan_age_s",
+)  # fmt: skip
+
+
+class MPCControllerBase:
+    """The sampled-data loop of the MPC baselines (`Controller` protocol): phase machine, solves, fallbacks.
+
+    `step(t, estimate, command)` runs at `rate_hz` (`loop.rate_hz`). A solve
+    happens on the first tick, then every 1 / `loop.solve_rate_hz` s, on the
+    tick where the phase machine switches (`loop.solve_on_phase_change`) and
+    whenever the held plan's phase at `t` disagrees with the phase machine (a
+    schedule mismatch). Between solves the held plan's interval at `t` is
+    applied (its contact force re-mapped through the current Jacobian).
+
+    Actuation:
+
+    * stance (phase machine): tau_m = -J(q)^T R^T f_c (`eq:leg_mapping`) from
+      the plan's contact force, the force scaled down whole if a torque would
+      exceed tau_max (reported in `torque_saturated`; the QP's first-interval
+      torque rows use the same measured J and R, so this only acts on held or
+      fallback plans);
+    * flight: the HFA's flight foot placement (`eq:s2s_raibert` target, IK,
+      joint PD; `hopopt.hfa.planner`);
+    * thrusts: the plan's, clipped to [0, t_max] (the QP bounds them already).
+
+    Fallback: a failed solve (status other than solved, or non-finite) or a
+    late one (wall time above `loop.solve_deadline_ms`) is not applied: the
+    previous plan's interval at `t` is ("the previous solution's next step");
+    without a previous plan, the safe allocation: the HFA vertical law
+    `eq:push_impedance_energy` straight up in stance, T_base / 3 per rotor.
+    Each such tick sets `fallback` and is counted in `fallbacks_total`; a
+    late solve's result still warm-starts the next solve. A non-finite
+    estimate gives zero hip torques and T_base / 3, also as a fallback.
+
+    Diagnostics (`DIAGNOSTIC_KEYS`, the same keys on every tick): `phase` (1
+    stance, 0 flight); `solved_this_tick`; `solve_time_us` (the whole MPC
+    update of this tick: schedule, reference, linearization, QP or NLP, plan;
+    0 on ticks that did not solve), split into `build_time_us` and
+    `solver_time_us`; `solver_iterations`; `solver_status` (`SolverStatus`
+    codes, -1 on ticks that did not solve); `objective`; `fallback`,
+    `fallbacks_total`; `late_solve`, `late_solves_total`;
+    `failed_solves_total`, `solves_total`; `compute_time_us` (this step()),
+    `tick_deadline_miss` (above `loop.tick_deadline_ms`, the paper's 2 ms) and
+    its total; `f_c_cmd` (3,) N W (zero in flight), `tau_des` (3,) N m W (the
+    applied first interval's moment about the CoM, r_c x f_c + M_t t),
+    `thrust_cmd` (3,) N; `torque_saturated`; `horizon_s`, `n_stance_steps`,
+    `time_to_phase_end_s`, `predicted_apex_height` (m above ground) of the
+    last schedule; `ground_height` (m); `plan_age_s`.
+
+    Subclasses implement `_solve(problem, t) -> SolveResult` and set `name`.
+    """
+
+    name = "mpc"
+
+    def __init__(self, params: Params, settings: MPCSettings | None = None):
+        if not isinstance(params, Params):
+            raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+        if settings is None:
+            from hopopt.mpc.settings import load_settings
+
+            settings = load_settings()
+        if not isinstance(settings, MPCSettings):
+            raise TypeError(f"settings must be MPCSettings (got {type(settings).__name__})")
+        if settings.loop.plan_foot_placement:
+            raise ValueError(
+                "loop.plan_foot_placement: the MPC baselines do not plan foot placement; "
+                "set it to false (flight foot placement is the HFA's eq:s2s_raibert rule)"
+            )
+        self.params = params
+        self.settings = settings
+        self.rate_hz: float = settings.loop.rate_hz
+        self.solve_period = 1.0 / settings.loop.solve_rate_hz
+        self.planner = HFAPlanner(params)
+        self.leg = self.planner.leg
+        self.fsm = PhaseMachine(params)
+        self.predictor = SchedulePredictor(params, settings)
+        self._leg_jacobians = {
+            phase: BufferedFunction(leg_jacobians_function(self.leg, settings.horizon_steps(phase))) for phase in (0, 1)
+        }
+        self._leg_state = self.planner.buffered("hfa_leg_state")
+        self._foot_target = self.planner.buffered("hfa_foot_target")
+        self._joint_pd = self.planner.buffered("hfa_flight_joint_pd")
+        self._vertical = self.planner.buffered("hfa_vertical_force")
+        self.rotors = SRBModel(params).rotors
+        self.reset_counters()
+        self.ground_height = settings.loop.initial_ground_height
+        self.last_problem: MPCProblem | None = None
+
+    # ------------------------------------------------------------------ #
+
+    def reset_counters(self) -> None:
+        self.plan: MPCPlan | None = None
+        self.warm: MPCPlan | None = None
+        self.next_solve_time = -math.inf
+        self.counts = {"fallbacks": 0, "late": 0, "failed": 0, "solves": 0, "tick_misses": 0}
+        self._last_phase: int | None = None
+        self._last_attempt_failed = False
+
+    def reset(self, estimate: StateEstimate) -> None:
+        """Restart: phase from the leg length, counters and warm starts cleared, ground height from the foot if in stance."""
+        self.reset_counters()
+        self._reset_solver()
+        self.ground_height = self.settings.loop.initial_ground_height
+        if estimate.is_finite():
+            out = self._leg_state(estimate.q, estimate.R)
+            self.fsm.reset(leg_length=float(out[2]))
+            if self.fsm.phase == Phase.STANCE:
+                self.ground_height = float(estimate.p[2] - out[4])
+        else:
+            self.fsm.reset()
+
+    # ------------------------------------------------------------------ #
+
+    def _h_des(self, command: Command) -> float:
+        return self.params.hfa.h_des if command.h_des is None else float(command.h_des)
+
+    def build(self, t: float, estimate: StateEstimate, command: Command, phase: int, leg_out) -> MPCProblem:
+        """The problem of a solve at time t from the estimate (public so tests and benchmarks can call it)."""
+        params = self.params
+        l0, delta_td = params.robot.l0, params.hfa.delta_td
+        p_foot, J_now, r_c, z_above_foot = (np.array(leg_out[i]) for i in (0, 1, 3, 4))
+        h_des = self._h_des(command)
+        R = estimate.R
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        # World yaw rate of a body rate omega: e_z . (R omega).
+        yaw_rate = float((R @ estimate.omega)[2])
+        v_des = command.v_xy_des
+        target_now = self._foot_target(estimate.v[:2], v_des, R)
+        p_td_now = np.array(target_now[3])
+        target_later = self._foot_target(v_des, v_des, _rz(yaw))
+        p_td_later = np.array(target_later[3])
+
+        def heights(p_target, R_td):
+            """CoM heights at the phase machine's touchdown (leg at l0 - Delta_td along the target, attitude R_td) and at liftoff (l0)."""
+            r = R_td @ p_target  # CoM to foot, world frame, leg at l0
+            offset = float(np.hypot(r[0], r[1]))
+            return (
+                max(-r[2] * (l0 - delta_td) / l0, 1e-3),
+                math.sqrt(max(l0**2 - offset**2, 1e-6)),
+            )
+
+        if phase == Phase.STANCE:
+            z = float(z_above_foot)
+            offset_now = float(np.hypot(r_c[0], r_c[1]))
+            lo_now = math.sqrt(max(l0**2 - offset_now**2, 1e-6))
+            foot_now = estimate.p + r_c
+        else:
+            z = float(estimate.p[2] - self.ground_height)
+            lo_now = l0
+            foot_now = np.array([estimate.p[0], estimate.p[1], self.ground_height])
+        # The next touchdown: in flight, the foot target now at the current attitude
+        # (a tilted trunk lands lower); from stance, the command's target upright.
+        td_height, lo_next = heights(p_td_now, R) if phase == Phase.FLIGHT else heights(p_td_later, _rz(yaw))
+        schedule = self.predictor.predict(int(phase), z, float(estimate.v[2]), h_des, lo_now, td_height, lo_next)
+        inputs = ReferenceInputs(
+            p0=estimate.p, v0=estimate.v, yaw0=yaw, yaw_rate0=yaw_rate, v_xy_des=np.asarray(v_des, float),
+            ground_height=self.ground_height, foot_now=foot_now, p_foot_td_now=p_td_now, p_foot_td_later=p_td_later,
+        )  # fmt: skip
+        reference = build_reference(schedule, inputs, params, h_des)
+        N = schedule.N
+        J_out = self._leg_jacobians[int(phase)](reference.p_foot_body.T)
+        J_pred = np.asarray(J_out[0]).reshape(3, N, 3).transpose(1, 0, 2).copy()
+        bad = (np.asarray(J_out[1]).ravel() < 0) | ~np.isfinite(J_pred).all(axis=(1, 2))
+        if bad.any():
+            # A predicted foot outside the workspace (the reference CoM has moved far
+            # from the foot): its IK is clamped and J may be singular. Use the leg
+            # straight below at the same length instead, a bound that stays finite.
+            feet = reference.p_foot_body.copy()
+            lengths = np.clip(np.linalg.norm(feet[bad], axis=1), 0.6 * l0, l0)
+            feet[bad] = np.column_stack([np.zeros((bad.sum(), 2)), -lengths])
+            J_out = self._leg_jacobians[int(phase)](feet.T)
+            J_pred = np.asarray(J_out[0]).reshape(3, N, 3).transpose(1, 0, 2).copy()
+        return build_problem(params, self.settings, schedule, reference, int(phase), estimate, J_now, J_pred, h_des)
+
+    def _solve(self, problem: MPCProblem, t: float) -> SolveResult:
+        raise NotImplementedError
+
+    def _reset_solver(self) -> None:
+        """Drop the solver's warm-start state (subclasses)."""
+
+    def _safe_inputs(self, phase: int, leg_out, estimate: StateEstimate, command: Command) -> np.ndarray:
+        u = np.zeros(NU)
+        u[3:] = self.params.robot.limits.T_base / 3.0
+        if phase == Phase.STANCE:
+            f = self._vertical(float(leg_out[4]), float(estimate.v[2]), self._h_des(command))
+            u[2] = float(f[0])
+        return u
+
+    def step(self, t: float, estimate: StateEstimate, command: Command) -> Actuation:
+        """One control tick (see the class docstring)."""
+        tick_start = time.perf_counter()
+        limits = self.params.robot.limits
+        diag = {key: 0 for key in DIAGNOSTIC_KEYS}
+        if not isinstance(estimate, StateEstimate):
+            raise TypeError(f"estimate must be a StateEstimate (got {type(estimate).__name__})")
+        if not isinstance(command, Command):
+            raise TypeError(f"command must be a Command (got {type(command).__name__})")
+        if not estimate.is_finite() or not math.isfinite(t):
+            self.counts["fallbacks"] += 1
+            thrusts = np.full(3, limits.T_base / 3.0)
+            diag.update(phase=int(self.fsm.phase), fallback=True, solver_status=SolverStatus.NOT_SOLVED_THIS_TICK)
+            return self._finish(np.zeros(3), thrusts, np.zeros(3), np.zeros(3), diag, tick_start)
+        leg_out = self._leg_state(estimate.q, estimate.R)
+        update = self.fsm.update(t, float(leg_out[2]))
+        phase = int(update.phase)
+        if phase == Phase.STANCE:
+            # The stance foot is on the ground: anchor the ground height there.
+            self.ground_height = float(estimate.p[2] - leg_out[4])
+        phase_changed = self._last_phase is not None and phase != self._last_phase
+        self._last_phase = phase
+        mismatch = self.plan is not None and bool(self.plan.stance[self.plan.index_at(t)]) != (phase == Phase.STANCE)
+        due = (
+            t >= self.next_solve_time - 1e-9
+            or (phase_changed and self.settings.loop.solve_on_phase_change)
+            # A schedule mismatch re-solves at once, unless the last attempt failed
+            # (then the periodic solve retries: a failure is not retried every tick).
+            or (mismatch and not self._last_attempt_failed)
+        )
+        fallback = False
+        diag.update(
+            solver_status=SolverStatus.NOT_SOLVED_THIS_TICK, solver_iterations=0, solve_time_us=0.0,
+            build_time_us=0.0, solver_time_us=0.0,
+        )  # fmt: skip
+        if due:
+            solve_start = time.perf_counter()
+            problem = self.build(t, estimate, command, phase, leg_out)
+            build_us = (time.perf_counter() - solve_start) * 1e6
+            self.last_problem = problem
+            result = self._solve(problem, t)
+            # The whole MPC update: schedule, reference, linearization, QP/NLP, plan.
+            solve_us = (time.perf_counter() - solve_start) * 1e6
+            self.counts["solves"] += 1
+            self.next_solve_time = t + self.solve_period
+            late = solve_us > 1e3 * self.settings.loop.solve_deadline_ms
+            ok = result.plan is not None and result.status == SolverStatus.SOLVED
+            if result.plan is not None:
+                self.warm = result.plan
+            if late:
+                self.counts["late"] += 1
+            if not ok:
+                self.counts["failed"] += 1
+            self._last_attempt_failed = not ok
+            if ok and not late:
+                self.plan = result.plan
+            else:
+                fallback = True
+            diag.update(
+                solved_this_tick=True, solve_time_us=solve_us, build_time_us=build_us,
+                solver_time_us=result.solve_time_us, solver_iterations=result.iterations,
+                solver_status=result.status, objective=result.objective, late_solve=late,
+                horizon_s=problem.schedule.horizon_s, n_stance_steps=int(problem.schedule.stance.sum()),
+                time_to_phase_end_s=problem.schedule.time_to_next_event(),
+                predicted_apex_height=float(problem.schedule.apex_heights[0]) if problem.schedule.apex_heights.size else math.nan,
+            )  # fmt: skip
+        elif self.last_problem is not None:
+            sch = self.last_problem.schedule
+            diag.update(
+                horizon_s=sch.horizon_s, n_stance_steps=int(sch.stance.sum()), time_to_phase_end_s=sch.time_to_next_event(),
+                predicted_apex_height=float(sch.apex_heights[0]) if sch.apex_heights.size else math.nan,
+            )  # fmt: skip
+        plan_matches = self.plan is not None and bool(self.plan.stance[self.plan.index_at(t)]) == (phase == Phase.STANCE)
+        if self.plan is not None and (plan_matches or phase == Phase.FLIGHT):
+            u = self.plan.inputs_at(t)
+            diag["plan_age_s"] = t - self.plan.t_solve
+        else:
+            u = self._safe_inputs(phase, leg_out, estimate, command)
+            fallback = True
+            diag["plan_age_s"] = math.nan
+        if fallback:
+            self.counts["fallbacks"] += 1
+        J_now, r_c = np.array(leg_out[1]), np.array(leg_out[3])
+        if phase == Phase.STANCE:
+            f_c = u[:3].copy()
+            tau = -J_now.T @ (estimate.R.T @ f_c)
+            # Beyond the QP's tolerance only for a fresh solve (its first interval's rows
+            # use this J and R); a held or fallback plan may ask more. The force is then
+            # scaled down whole, keeping its direction (clipping each torque alone would
+            # turn the force and add a moment nobody planned).
+            excess = float(np.max(np.abs(tau))) / limits.tau_max
+            saturated = excess > 1.0 + 1e-6
+            if excess > 1.0:
+                f_c /= excess
+                tau /= excess
+        else:
+            f_c = np.zeros(3)
+            target = self._foot_target(estimate.v[:2], command.v_xy_des, estimate.R)
+            tau = np.array(self._joint_pd(np.array(target[5]), estimate.q, estimate.qd)[0])
+            saturated = False
+        thrusts = np.clip(u[3:], 0.0, limits.t_max)
+        # The first interval's moment about the CoM (eq:srb_wrench, world frame): what the plan asks of leg and rotors.
+        tau_des = np.cross(r_c, f_c) + (estimate.R @ self.rotors.moment_map_body) @ thrusts
+        diag.update(phase=phase, fallback=fallback, torque_saturated=saturated, ground_height=self.ground_height)
+        return self._finish(tau, thrusts, f_c, tau_des, diag, tick_start)
+
+    def _finish(self, tau, thrusts, f_c, tau_des, diag, tick_start) -> Actuation:
+        compute_us = (time.perf_counter() - tick_start) * 1e6
+        miss = compute_us > 1e3 * self.settings.loop.tick_deadline_ms
+        if miss:
+            self.counts["tick_misses"] += 1
+        diag.update(
+            f_c_cmd=np.asarray(f_c, dtype=float).copy(), tau_des=np.asarray(tau_des, dtype=float), thrust_cmd=thrusts.copy(),
+            fallbacks_total=self.counts["fallbacks"], late_solves_total=self.counts["late"],
+            failed_solves_total=self.counts["failed"], solves_total=self.counts["solves"],
+            compute_time_us=compute_us, tick_deadline_miss=miss, tick_deadline_misses_total=self.counts["tick_misses"],
+        )  # fmt: skip
+        for key in ("solved_this_tick", "late_solve", "fallback", "tick_deadline_miss", "torque_saturated"):
+            diag[key] = bool(diag[key])
+        return Actuation(tau_m=np.asarray(tau, dtype=float), thrusts=np.asarray(thrusts, dtype=float), diagnostics=diag)
+
+
+def _rz(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class ConvexMPCController(MPCControllerBase):
+    """The convex SRB-MPC as a `Controller`: `ConvexMPCController(params, settings)`; see `ConvexSRBMPC` and `MPCControllerBase`."""
+
+    name = "mpc"
+
+    def __init__(self, params: Params, settings: MPCSettings | None = None):
+        super().__init__(params, settings)
+        self.mpc = ConvexSRBMPC(params, self.settings)
+
+    def _solve(self, problem: MPCProblem, t: float) -> SolveResult:
+        return self.mpc.solve(problem, self.warm, t)
+
+    def _reset_solver(self) -> None:
+        if hasattr(self, "mpc"):
+            self.mpc.reset()
