@@ -38,7 +38,7 @@ def _params_show(args) -> int:
 def _params_check(args) -> int:
     try:
         params = load(args.file)
-    except (ParameterError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError) as err:  # ParameterError, ScenarioError, bad arguments
         print(f"error: {args.file}: {err}", file=sys.stderr)
         return 1
     print(f"ok: {params.source_path}")
@@ -78,6 +78,19 @@ def _run(args) -> int:
           f"pitch {s['pitch_range_deg'][0]:+.1f}..{s['pitch_range_deg'][1]:+.1f} deg (std {s['pitch_std_deg']:.1f})")
     print(f"  peak compression {s['peak_compression_mm']:.1f} mm, realtime factor {s['realtime_factor']:.1f}x")
     print(f"wrote {out}/ (log.npz, summary.json, params.json, figures)")
+    return 0
+
+
+def _compare(args) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from hopopt.experiment import compare, parse_seeds
+
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    out = Path(args.out or f"runs/compare_{Path(args.scenario).stem}_{args.plant}")
+    rows = compare(args.scenario, controllers, load(args.config), out, plant=args.plant, sensing=args.sensing,
+                   seeds=parse_seeds(args.seeds), duration=args.duration, progress=not args.no_progress)
+    print((out / "compare.md").read_text())
+    print(f"wrote {out}/ (compare.json, compare.md, figures) with {len(rows)} rows")
     return 0
 
 
@@ -122,6 +135,18 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--config", default=None, help="parameter file (default: packaged)")
     p_run.set_defaults(func=_run)
 
+    p_cmp = sub.add_parser("compare", help="run several controllers on identical scenario, plant, sensing and seeds")
+    p_cmp.add_argument("scenario")
+    p_cmp.add_argument("--controllers", default="hfa,mpc,nmpc", help="comma-separated (default: hfa,mpc,nmpc)")
+    p_cmp.add_argument("--plant", default="srb", choices=PLANTS)
+    p_cmp.add_argument("--sensing", default=None, choices=SENSING)
+    p_cmp.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,5 (default: 0-4)")
+    p_cmp.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
+    p_cmp.add_argument("--out", default=None, help="output folder (default: runs/compare_SCENARIO_PLANT)")
+    p_cmp.add_argument("--no-progress", action="store_true")
+    p_cmp.add_argument("--config", default=None, help="parameter file (default: packaged)")
+    p_cmp.set_defaults(func=_compare)
+
     p_gen = sub.add_parser("codegen", help="export the HFA to C/C++ for the robot and build it")
     p_gen.add_argument("--out", default="hfa_onboard", help="output folder (default: ./hfa_onboard)")
     p_gen.add_argument("--no-build", action="store_true", help="only write the sources and print the build commands")
@@ -134,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ParameterError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError) as err:  # ParameterError, ScenarioError, bad arguments
         print(f"error: {err}", file=sys.stderr)
         return 1
 

@@ -78,7 +78,10 @@ def simulate_request(request: RunRequest, params: Params, progress: bool = True)
         progress=progress,
         propellers_enabled=request.propellers_enabled,
     )
-    result.meta.setdefault("controller", request.controller)
+    # The simulator records the class; runs are named by the CLI's controller name.
+    for meta in (result.meta, result.log.meta):
+        meta["controller_class"] = meta.get("controller")
+        meta["controller"] = request.controller
     return result
 
 
@@ -102,3 +105,56 @@ def params_record(params: Params) -> dict:
             for name, q in params.rows()
         },
     }
+
+
+def parse_seeds(text: str) -> list[int]:
+    """"0-4" -> [0, 1, 2, 3, 4]; "0,2,5" -> [0, 2, 5]; "3" -> [3]."""
+    seeds: list[int] = []
+    for part in str(text).split(","):
+        part = part.strip()
+        try:
+            if "-" in part:
+                lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo:
+                    raise ValueError
+                seeds.extend(range(lo, hi + 1))
+            else:
+                seeds.append(int(part))
+        except ValueError:
+            raise ValueError(f"seeds must look like '0-4' or '0,2,5' (got {text!r})") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct non-negative integers (got {text!r})")
+    return seeds
+
+
+def compare(
+    scenario: str,
+    controllers: list[str],
+    params: Params,
+    out_dir: str | Path,
+    plant: str = "srb",
+    sensing: str | None = None,
+    seeds: list[int] = (0,),
+    duration: float | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    """Run every controller on identical scenario, plant, sensing and seeds; write compare.json/.md and figures."""
+    from hopopt.analysis.compare import compare_runs
+
+    if not controllers:
+        raise ValueError("controllers must name at least one controller")
+    for name in controllers:
+        if name not in CONTROLLERS:
+            raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+    results: dict[str, list] = {}
+    for name in controllers:
+        results[name] = []
+        for seed in seeds:
+            request = RunRequest(scenario, name, plant, sensing=sensing, seed=seed, duration=duration)
+            if progress:
+                print(f"== {name}, seed {seed}", flush=True)
+            results[name].append(simulate_request(request, params, progress=progress))
+    out = Path(out_dir)
+    rows = compare_runs(results, out)
+    write_json_atomically(out / "params.json", params_record(params))
+    return rows
