@@ -1,0 +1,49 @@
+"""The reduced versions of the study scripts run and write complete reports."""
+
+from __future__ import annotations
+
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
+
+
+def _run_study(name: str, argv: list[str]) -> None:
+    old = sys.argv
+    sys.argv = [name, *argv]
+    try:
+        with pytest.raises(SystemExit) as done:
+            runpy.run_path(str(STUDIES / name), run_name="__main__")
+        assert done.value.code == 0
+    finally:
+        sys.argv = old
+
+
+def test_paper_experiments_reduced(tmp_path):
+    _run_study("paper_experiments.py", ["--out", str(tmp_path), "--reduced", "--no-progress"])
+    report = (tmp_path / "report.md").read_text()
+    results = json.loads((tmp_path / "report.json").read_text())
+    # Four scenarios on two plants plus the leg-only slope on each.
+    assert len(results) == 10
+    assert {r["case"]["plant"] for r in results.values()} == {"srb", "multibody"}
+    for label, r in results.items():
+        assert (tmp_path / label / "summary.json").is_file()
+        assert r["summary"]["duration_s"] > 0
+    # The push run lasts past the first push, so its recovery is measured.
+    assert results["push_srb"]["push_recovery"] and "push 1 at 1.5 s" in report
+    for paper_number in ("67.3", "[-15.8, +3.1]", "[-7.7, +2.2]", "upright", "unstable"):
+        assert paper_number in report
+
+
+def test_compare_hfa_mpc_reduced(tmp_path):
+    _run_study("compare_hfa_mpc.py", ["--out", str(tmp_path), "--reduced", "--no-progress"])
+    report = (tmp_path / "report.md").read_text()
+    results = json.loads((tmp_path / "report.json").read_text())
+    assert set(results) == {"indoor_srb", "outdoor_srb", "push_srb", "slope_srb"}
+    for rows in results.values():
+        assert [r["controller"] for r in rows] == ["hfa", "mpc", "nmpc"]
+    assert report.count("| hfa |") == 4
