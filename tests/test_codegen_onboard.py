@@ -7,26 +7,26 @@ recorded from the simulator, fault inputs, QP failures (max_iter = 1), the
 no-assist mode and a tilted R_des -- through the Python controller and the
 built binary and bounds every difference of torques and thrusts by 1e-8.
 
-Reference solver build: ProxSuite's Python package holds three builds of the
-same solver (portable, AVX2+FMA, AVX512+FMA) and imports the one the CPU
-supports. The onboard library is compiled portable (no FMA), so the
-reference runs in a subprocess on ProxSuite's portable build: same algorithm,
-same floating-point operations, and the twin matches it to the last bit.
-Against the vectorized build the Python process loads by default, the
-iterates differ in the last bits; `test_matches_vectorized_python_to_solver_precision`
-bounds that difference by what the solver tolerance allows.
+Reference solver build: the Python controller runs in this process on the
+ProxSuite build its package selects for the CPU (AVX512 / AVX2 / portable);
+the onboard library is compiled portable (no FMA). The two builds stop
+their iterations at slightly different points (the rotor QP's collective
+thrust, curvature 2 lambda = 2e-6, differed by 2e-4 N before the polish), so
+agreement to 1e-8 rests on the solution polish of both implementations
+(`hopopt.hfa.allocation.polish_qp`, `polish_qp` in hfa_runtime.cpp): each
+returns the exact optimum on the identified active set, a deterministic
+function of the QP data, which are bit-identical (generated code, no FMA).
 """
 
 from __future__ import annotations
 
 import math
-import pickle
 import re
 import subprocess
-import sys
 import warnings
 
 import numpy as np
+import proxsuite
 import pytest
 
 from hopopt import params as params_module
@@ -42,7 +42,12 @@ from hopopt.codegen import (
 )
 from hopopt.codegen.onboard import inputs_record, read_outputs_file, write_inputs_file
 from hopopt.hfa import DIAGNOSTIC_KEYS, HFAController, HFAPlanner, QPStatus
-from hopopt.hfa.allocation import EPS_ABS
+from hopopt.hfa.allocation import (
+    EPS_ABS,
+    POLISH_DUAL_TOLERANCE,
+    POLISH_INDEPENDENCE_TOLERANCE,
+    POLISH_PRIMAL_TOLERANCE,
+)
 from hopopt.interface import Command, Controller, StateEstimate
 from hopopt.models.so3 import exp_np, rpy_to_R
 
@@ -51,42 +56,9 @@ TOLERANCE = 1e-8  # N m and N: the acceptance bound on torques and thrusts
 DISCRETE_KEYS = (
     "phase", "touchdown", "liftoff", "stance_qp_status", "propeller_qp_status", "torque_bound_active",
     "friction_bound_active", "thrust_bound_active", "moment_saturated", "f_cz_scaled", "fault", "fault_reason", "fallback",
+    "polish_failed",
 )
 TIME_KEYS = ("solve_time_us", "stance_qp_time_us", "propeller_qp_time_us", "step_time_us")
-
-# Runs HFAController over pickled events on ProxSuite's portable build (see the module docstring).
-_REFERENCE_SCRIPT = r"""
-import pickle, sys, types, warnings
-detector = types.ModuleType("proxsuite.instructionset")
-detector.has_AVX512F = lambda: False
-detector.has_AVX2 = lambda: False
-sys.modules["proxsuite.instructionset"] = detector
-import proxsuite
-module = proxsuite.proxqp.dense.QP.__module__
-if not module.startswith("proxsuite.proxsuite_pywrap."):
-    sys.exit(f"expected ProxSuite's portable build, got {module}")
-from hopopt import params
-from hopopt.hfa import HFAController
-p = params.load()
-with open(sys.argv[1], "rb") as f:
-    runs = pickle.load(f)
-results = []
-for options, events in runs:
-    controller = HFAController(p, **options)
-    outputs = []
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        for event in events:
-            if event[0] == "reset":
-                controller.reset(event[1])
-            else:
-                a = controller.step(*event[1:])
-                outputs.append((a.tau_m, a.thrusts, a.diagnostics))
-    results.append((outputs, sum(issubclass(w.category, RuntimeWarning) for w in caught)))
-with open(sys.argv[2], "wb") as f:
-    pickle.dump(results, f)
-"""
-
 
 # --------------------------------------------------------------------------- #
 # Fixtures: the build and the input sequences
@@ -242,17 +214,6 @@ def fault_events(params, leg):
     return events
 
 
-def _reference(tmp_path, runs):
-    """Python HFAController outputs for `runs` [(options, events)] on ProxSuite's portable build."""
-    source, target = tmp_path / "runs.pkl", tmp_path / "reference.pkl"
-    with open(source, "wb") as f:
-        pickle.dump(runs, f)
-    result = subprocess.run([sys.executable, "-c", _REFERENCE_SCRIPT, str(source), str(target)], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr[-3000:]
-    with open(target, "rb") as f:
-        return pickle.load(f)
-
-
 def _replay(controller, events):
     outputs = []
     with warnings.catch_warnings(record=True) as caught:
@@ -289,8 +250,8 @@ def _compare(python_outputs, onboard_outputs, label):
 # --------------------------------------------------------------------------- #
 
 
-def test_onboard_step_matches_python_controller(onboard_build, params, tmp_path, random_events, cold_events, hop_events, fault_events):
-    """> 4000 ticks through HFAController and the built hfa_step: torques and thrusts within 1e-8 (in fact bit-equal)."""
+def test_onboard_step_matches_python_controller(onboard_build, params, random_events, cold_events, hop_events, fault_events):
+    """> 4000 ticks through HFAController (default ProxSuite build) and the built hfa_step: torques and thrusts within 1e-8."""
     runs = [
         ({}, random_events),
         ({}, cold_events),
@@ -301,10 +262,10 @@ def test_onboard_step_matches_python_controller(onboard_build, params, tmp_path,
         ({"propellers_enabled": False}, hop_events[:500]),
         ({"roll_pitch_des": (0.05, -0.03)}, random_events[400:800]),
     ]
-    reference = _reference(tmp_path, runs)
     total, worst = 0, 0.0
-    statuses = []
-    for (options, events), (python_outputs, python_warnings) in zip(runs, reference):
+    statuses, onboard_statuses = [], []
+    for options, events in runs:
+        python_outputs, python_warnings = _replay(HFAController(params, **options), events)
         controller = OnboardHFAController(params, build_dir=onboard_build.out_dir, **options)
         onboard_outputs, onboard_warnings = _replay(controller, events)
         label = f"run {options or 'default'}"
@@ -312,8 +273,11 @@ def test_onboard_step_matches_python_controller(onboard_build, params, tmp_path,
         assert python_warnings == onboard_warnings  # one RuntimeWarning per controller on its first fault
         total += len(onboard_outputs)
         statuses += [d for _, _, d in python_outputs]
+        onboard_statuses += [d for _, _, d in onboard_outputs]
     assert total >= 4000
-    assert worst <= TOLERANCE
+    assert worst <= TOLERANCE, f"largest torque/thrust difference {worst:.3e} (ProxSuite module {proxsuite.proxqp.dense.QP.__module__})"
+    # Every solved QP was polished on both sides (the agreement rests on it).
+    assert not any(d["polish_failed"] for d in statuses + onboard_statuses)
     # The sequences exercise every branch: both phases and events, every QP outcome, every bound, every fault.
     count = lambda key, value: sum(d[key] == value for d in statuses)  # noqa: E731
     assert count("phase", 1) > 800 and count("phase", 0) > 800
@@ -346,36 +310,34 @@ def test_fault_ticks_send_the_safe_actuation(onboard_build, params, fault_events
         assert any(np.abs(tau).max() > 0 for tau, _, d in outputs[-4:] if not d["fault"])
 
 
-def test_matches_vectorized_python_to_solver_precision(onboard_build, params, hop_events):
-    """Against the Python controller on the ProxSuite build this process loads (AVX/FMA), at the default eps_abs.
+def test_polished_twin_does_not_depend_on_the_solver_tolerance(onboard_build, params, cold_events):
+    """The twin at eps_abs = 1 (ProxSuite stops far from the optimum) against Python at the default 1e-9, 600 cold ticks.
 
-    Both solve each QP to |KKT residual| <= eps_abs = 1e-9, from iterates that
-    differ in the last bits. A solution is then known to about eps_abs / mu
-    along a Hessian direction of curvature mu: the stance QP (scaled, mu ~ 0.5
-    in the friction usage y) gives hip torques to ~1e-8 N m; the rotor QP's
-    collective direction (1,1,1) has curvature only 2 lambda = 2e-6 (the
-    residual_regularization), so the collective thrust is known only to
-    eps_abs / (2 lambda) = 5e-4 N, while the moment-producing part is well
-    determined. The bounds below are those, with margin.
+    Without the polish the rotor QP's collective alone would be off by up to
+    eps_abs / (2 lambda); polished, both give the exact optimum, so torques
+    and thrusts agree to the same 1e-8. At this tolerance ProxSuite often
+    misreads the active set, so this runs the polish's correction steps
+    (dropping wrong-signed rows, Goldfarb-Idnani additions) in C++.
     """
     python = HFAController(params)
-    onboard = OnboardHFAController(params, build_dir=onboard_build.out_dir)
-    collective = np.ones(3) / math.sqrt(3.0)
-    lam = params.hfa.residual_regularization
-    worst = np.zeros(3)
-    for event in hop_events:
-        if event[0] == "reset":
-            python.reset(event[1])
-            onboard.reset(event[1])
-            continue
-        a, b = python.step(*event[1:]), onboard.step(*event[1:])
-        assert a.diagnostics["phase"] == b.diagnostics["phase"]
-        d_thrust = a.thrusts - b.thrusts
-        along = float(d_thrust @ collective)
-        worst = np.maximum(worst, [np.abs(a.tau_m - b.tau_m).max(), np.abs(d_thrust - along * collective).max(), abs(along)])
-    assert worst[0] <= 1e-6  # N m
-    assert worst[1] <= 1e-6  # N, the moment-producing part of the thrusts
-    assert worst[2] <= 2.0 * EPS_ABS / (2.0 * lam)  # N, the collective
+    onboard = OnboardHFAController(params, build_dir=onboard_build.out_dir, eps_abs=1.0)
+    python_outputs, _ = _replay(python, cold_events)
+    onboard_outputs, _ = _replay(onboard, cold_events)
+    solved = sum(d["stance_qp_status"] == QPStatus.SOLVED for _, _, d in onboard_outputs)
+    assert solved > 50
+    assert _compare(python_outputs, onboard_outputs, "eps_abs 1 vs 1e-9") <= TOLERANCE
+
+
+def test_polish_constants_are_the_python_ones(onboard_build):
+    """hfa_runtime.cpp's polish tolerances are hopopt.hfa.allocation's."""
+    source = (onboard_build.out_dir / "hfa_runtime.cpp").read_text()
+
+    def constant(name):
+        return float(re.search(rf"constexpr double {name} = (\S+);", source).group(1))
+
+    assert constant("kPolishPrimalTolerance") == POLISH_PRIMAL_TOLERANCE
+    assert constant("kPolishDualTolerance") == POLISH_DUAL_TOLERANCE
+    assert constant("kPolishIndependenceTolerance") == POLISH_INDEPENDENCE_TOLERANCE
 
 
 def test_time_going_backwards_raises_like_python(onboard_build, params, random_events):
@@ -401,7 +363,8 @@ def test_no_heap_allocation_after_init(onboard_build, tmp_path, random_events, h
         record.t = 0.002 * (k + 1) if math.isfinite(record.t) else record.t
     source = tmp_path / "inputs.bin"
     write_inputs_file(source, records)
-    for extra in ([], ["--reset-every", "97"], ["--max-iter", "1"], ["--no-propellers"]):
+    # --eps-abs 1: ProxSuite stops early and the polish takes its correction steps.
+    for extra in ([], ["--reset-every", "97"], ["--max-iter", "1"], ["--eps-abs", "1.0"], ["--no-propellers"]):
         target = tmp_path / "outputs.bin"
         result = subprocess.run([str(onboard_build.replay), str(source), str(target), *extra], capture_output=True, text=True)
         assert result.returncode == 0, result.stderr

@@ -1,10 +1,12 @@
-"""HFA allocation: eq:stance_force_qp and eq:prop_residual_lsq invariants, leg first, and scipy cross-checks."""
+"""HFA allocation: eq:stance_force_qp and eq:prop_residual_lsq invariants, leg first, scipy cross-checks, and the solution polish."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
+import proxsuite
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
@@ -12,6 +14,8 @@ from scipy.optimize import minimize
 
 from hopopt import params as hopopt_params
 from hopopt.hfa.allocation import (
+    EPS_ABS,
+    POLISH_PRIMAL_TOLERANCE,
     PropellerAllocator,
     QPStatus,
     StanceAllocator,
@@ -19,6 +23,7 @@ from hopopt.hfa.allocation import (
     flight_allocation,
     friction_polygon,
     friction_polygon_moment_error_bound,
+    polish_qp,
     propeller_residual,
     stance_leg_force,
 )
@@ -373,6 +378,207 @@ def test_flight_allocation_gives_all_to_rotors(params):
     P = R[:, :2].T
     # 1.7 N m is within reach of the rotors: it is realized (up to the regularization bias).
     np.testing.assert_allclose(P @ flight.propeller.tau_rotor, P @ tau_des, atol=1e-3)
+
+
+# --------------------------------------------------------------------------- #
+# Solution polish (polish_qp): exact KKT points of both QPs
+# --------------------------------------------------------------------------- #
+
+POLISH_PROPERTY = settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+KKT_TOLERANCE = 1e-10
+_FUNCTIONS = build_functions(_PARAMS)
+
+
+def _proxsuite(H, g, C, l, u, eps_abs):
+    """A fresh ProxSuite dense solve (no warm start): x, z (ProxSuite's sign convention) and the status."""
+    qp = proxsuite.proxqp.dense.QP(H.shape[0], 0, C.shape[0])
+    qp.settings.eps_abs = eps_abs
+    qp.settings.eps_rel = 0.0
+    qp.init(H, g, None, None, C, l, u)
+    qp.solve()
+    return qp.results.x.copy(), qp.results.z.copy(), qp.results.info.status
+
+
+def _stance_qp(case):
+    f_cz_des, tau_des, r_c, R, J = case
+    out = _FUNCTIONS["hfa_stance_qp_data"](f_cz_des, tau_des, r_c, R, J)
+    H, g, C, l, u = (np.array(v, dtype=float) for v in out[:5])
+    return H, g.ravel(), C, l.ravel(), u.ravel(), float(out[5]), bool(float(out[8]) >= 0.5)
+
+
+def _propeller_qp(tau_res, R):
+    H, g, C, l, u = (np.array(v, dtype=float) for v in _FUNCTIONS["hfa_propeller_qp_data"](tau_res, R))
+    return H, g.ravel(), C, l.ravel(), u.ravel()
+
+
+def _assert_kkt(H, g, C, l, u, x, z, tol=KKT_TOLERANCE):
+    """KKT conditions of min 1/2 x'Hx + g'x s.t. l <= Cx <= u, checked from scratch (z > 0: upper, z < 0: lower bound)."""
+    r = C @ x
+    np.testing.assert_array_less(np.abs(H @ x + g + C.T @ z), tol)  # stationarity
+    assert np.all(r <= u + tol) and np.all(r >= l - tol)  # primal feasibility
+    # Dual feasibility + complementarity of the two-sided rows: a positive
+    # multiplier only at the upper bound, a negative one only at the lower
+    # bound (u - l >= 1 here, so a wrong sign gives a gap of |z| at least).
+    assert np.all(np.maximum(z, 0.0) * (u - r) <= tol)
+    assert np.all(np.maximum(-z, 0.0) * (r - l) <= tol)
+
+
+def _error_bound_holds(H, g, C, l, u, x_hat, z_hat, x_star, z_star):
+    """The a-posteriori bound of ProxSuite's point (x_hat, z_hat) against the exact optimum (x_star, z_star).
+
+    With e = x_hat - x_star and the dual residual r_d = H x_hat + g + C' z_hat,
+    H e = r_d - C'(z_hat - z_star), so
+    e'He = e'r_d - (Ce)'z_hat + (Ce)'z_star. The optimum's multipliers sit on
+    active bounds with the right sign, so (Ce)'z_star <= sum |z_star_i| viol_i(x_hat)
+    (ProxSuite's primal residual), and x_star is feasible, so
+    -(Ce)'z_hat <= sum |z_hat_i| slack_i(x_hat) on z_hat's side (the
+    complementarity gap, which ProxSuite's eps_abs does not control). Hence
+    e'He <= e'r_d + viol . |z_star| + gap: an error of curvature lambda is
+    bounded by sqrt(rhs / lambda), small in the well-conditioned directions.
+    """
+    e = x_hat - x_star
+    r = C @ x_hat
+    r_d = H @ x_hat + g + C.T @ z_hat
+    violation = np.maximum(np.maximum(r - u, l - r), 0.0)
+    gap = np.where(z_hat > 0, z_hat * (u - r), np.where(z_hat < 0, -z_hat * (r - l), 0.0))
+    rhs = e @ r_d + violation @ np.abs(z_star) + gap.sum()
+    lhs = e @ H @ e
+    return lhs <= rhs + 1e-15 * (1.0 + abs(rhs)), lhs, rhs
+
+
+@st.composite
+def propeller_case(draw):
+    """(tau_res, R): small (interior), medium and saturating residual moments at a tilted attitude."""
+    scale = draw(st.sampled_from([0.05, 2.0, 40.0]))
+    return draw(residual_case(max_moment=scale))
+
+
+@POLISH_PROPERTY
+@given(case=stance_case(zero_force=False))
+def test_polished_stance_qp_satisfies_kkt(case):
+    """The polished stance QP (friction usage y) is an exact KKT point, and ProxSuite's own y obeys the error bound to it."""
+    H, g, C, l, u, f_cz_cmd, solve_needed = _stance_qp(case)
+    assume(solve_needed)
+    x_hat, z_hat, status = _proxsuite(H, g, C, l, u, EPS_ABS)
+    assert status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+    polished = polish_qp(H, g, C, l, u, x_hat, z_hat)
+    assert polished.accepted
+    _assert_kkt(H, g, C, l, u, polished.x, polished.z)
+    assert np.all(polished.z[polished.active == 0] == 0) and np.count_nonzero(polished.active) <= 2
+    assert np.all(np.abs(C @ polished.x - np.where(polished.active > 0, u, l))[polished.active != 0] <= POLISH_PRIMAL_TOLERANCE)
+    ok, lhs, rhs = _error_bound_holds(H, g, C, l, u, x_hat, z_hat, polished.x, polished.z)
+    assert ok, (lhs, rhs)
+    # H's condition number is below ~2 here (only its scale varies with the demand), so every direction is
+    # well conditioned: ProxSuite's y is within sqrt(bound / lambda_min) of the polished one.
+    eigenvalues = np.linalg.eigvalsh(H)
+    assert eigenvalues[-1] <= 10.0 * eigenvalues[0]
+    assert np.max(np.abs(x_hat - polished.x)) <= math.sqrt(max(rhs, 0.0) / eigenvalues[0]) + 1e-12
+    # The allocator returns the polished point (exactly feasible: alpha = 1).
+    result = stance_leg_force(*case, _PARAMS)
+    assert result.status == QPStatus.SOLVED and not result.polish_failed
+    np.testing.assert_allclose(result.f_c[:2], f_cz_cmd * polished.x, rtol=0, atol=1e-9 * max(1.0, f_cz_cmd))
+
+
+@POLISH_PROPERTY
+@given(case=propeller_case())
+def test_polished_propeller_qp_satisfies_kkt_and_ignores_eps_abs(params, case):
+    """eq:prop_residual_lsq polished: exact KKT point, the same at eps_abs 1e-6 and 1e-9, and the error bound of ProxSuite's dt."""
+    H, g, C, l, u = _propeller_qp(*case)
+    polished = {}
+    for eps_abs in (1e-6, 1e-9):
+        x_hat, z_hat, status = _proxsuite(H, g, C, l, u, eps_abs)
+        assert status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        result = polish_qp(H, g, C, l, u, x_hat, z_hat)
+        assert result.accepted
+        _assert_kkt(H, g, C, l, u, result.x, result.z)
+        ok, lhs, rhs = _error_bound_holds(H, g, C, l, u, x_hat, z_hat, result.x, result.z)
+        assert ok, (eps_abs, lhs, rhs)
+        polished[eps_abs] = (result, x_hat, rhs)
+    (coarse, _, _), (fine, x_fine, rhs_fine) = polished[1e-6], polished[1e-9]
+    np.testing.assert_allclose(coarse.x, fine.x, rtol=0, atol=1e-10)  # the polish removes the eps_abs dependence
+    # Well-conditioned directions (the roll/pitch moment M dt, curvature 2 sigma^2 ~ 0.15): ProxSuite at 1e-9
+    # is close; the collective (1,1,1) direction (curvature 2 lambda = 2e-6) is what the polish pins down.
+    lam = params.hfa.residual_regularization
+    eigenvalues, vectors = np.linalg.eigh(H)
+    assert eigenvalues[0] == pytest.approx(2 * lam, rel=1e-6)
+    along = np.abs(vectors.T @ (x_fine - fine.x))
+    assert np.all(along <= np.sqrt(max(rhs_fine, 0.0) / eigenvalues) + 1e-12)
+    # The allocator returns the polished point.
+    allocated = propeller_residual(*case, params)
+    assert allocated.status == QPStatus.SOLVED and not allocated.polish_failed
+    np.testing.assert_allclose(allocated.delta_t, fine.x, rtol=0, atol=1e-9)
+
+
+def _enumerated_optimum(H, g, C, l, u):
+    """Exact optimum by trying every active set (each row free, at l or at u): the feasible KKT point of least objective."""
+    n, m = H.shape[0], C.shape[0]
+    best = None
+    for sides in itertools.product((0, -1, 1), repeat=m):
+        rows = [i for i in range(m) if sides[i]]
+        if len(rows) > n:
+            continue
+        C_W = C[rows]
+        if rows and np.linalg.matrix_rank(C_W) < len(rows):
+            continue
+        K = np.block([[H, C_W.T], [C_W, np.zeros((len(rows), len(rows)))]])
+        b = np.array([u[i] if sides[i] > 0 else l[i] for i in rows])
+        x = np.linalg.solve(K, np.concatenate([-g, b]))[:n]
+        r = C @ x
+        if np.all(r <= u + 1e-9) and np.all(r >= l - 1e-9):
+            value = 0.5 * x @ H @ x + g @ x
+            if best is None or value < best[1]:
+                best = (x, value)
+    return best[0]
+
+
+@POLISH_PROPERTY
+@given(case=propeller_case(), guess=st.sampled_from(["zero", "box_corner", "random"]), seed=st.integers(0, 2**16))
+def test_polish_corrects_a_wrong_active_set(case, guess, seed):
+    """From a poor guess (all rows free, every box row at a bound, a random point) the active-set loop still reaches the optimum."""
+    H, g, C, l, u = _propeller_qp(*case)
+    rng = np.random.default_rng(seed)
+    if guess == "zero":
+        x0, z0 = np.zeros(3), np.zeros(4)
+    elif guess == "box_corner":
+        x0, z0 = u[:3].copy(), np.array([1.0, 1.0, 1.0, 0.0])
+    else:
+        x0, z0 = rng.uniform(l[:3], u[:3]), rng.normal(0.0, 1.0, 4)
+    result = polish_qp(H, g, C, l, u, x0, z0)
+    assert result.accepted
+    _assert_kkt(H, g, C, l, u, result.x, result.z)
+    np.testing.assert_allclose(result.x, _enumerated_optimum(H, g, C, l, u), rtol=0, atol=1e-9)
+
+
+def test_polish_drops_dependent_rows():
+    """A constraint given twice (and scaled) is active once in the working set: well-posed KKT, the exact projection."""
+    H = np.diag([2.0, 4.0])
+    g = np.array([-8.0, -4.0])  # unconstrained optimum (4, 1)
+    C = np.array([[1.0, 1.0], [2.0, 2.0], [1.0, -1.0]])
+    l = np.array([-10.0, -20.0, -10.0])
+    u = np.array([3.0, 6.0, 10.0])  # x1 + x2 <= 3 twice
+    result = polish_qp(H, g, C, l, u, np.array([2.3, 0.7]), np.array([1.0, 1.0, 0.0]))
+    assert result.accepted and np.count_nonzero(result.active) == 1
+    # min (x1-4)^2 + 2 (x2-1)^2 on x1 + x2 = 3: 2 (x1 - 4) = 4 (x2 - 1), so x = (8/3, 1/3)
+    np.testing.assert_allclose(result.x, [8.0 / 3.0, 1.0 / 3.0], rtol=0, atol=1e-14)
+    _assert_kkt(H, g, C, l, u, result.x, result.z, tol=1e-13)
+
+
+def test_polish_rejects_an_infeasible_problem_and_keeps_the_guess():
+    """No point meets both rows: the loop runs out of independent rows, the guess comes back unchanged and not accepted."""
+    H, g = np.array([[1.0]]), np.array([0.0])
+    C = np.array([[1.0], [1.0]])
+    l, u = np.array([-10.0, 2.0]), np.array([1.0, 10.0])  # x <= 1 and x >= 2
+    x0, z0 = np.array([0.5]), np.array([0.0, -0.5])
+    result = polish_qp(H, g, C, l, u, x0, z0)
+    assert not result.accepted and result.iterations >= 1
+    np.testing.assert_array_equal(result.x, x0)
+    np.testing.assert_array_equal(result.z, z0)
+    with pytest.raises(ValueError, match="shapes"):
+        polish_qp(H, g, C, l, u, np.zeros(2), z0)
+    with pytest.raises(ValueError, match="finite"):
+        polish_qp(H, [np.nan], C, l, u, x0, z0)
+    with pytest.raises(ValueError, match="l < u"):
+        polish_qp(H, g, C, np.array([1.0, 2.0]), np.array([1.0, 10.0]), x0, z0)
 
 
 # --------------------------------------------------------------------------- #

@@ -16,10 +16,11 @@ found from the installed packages by `find_include_dirs()`:
 Why these flags: ProxSuite's dense headers need C++17; `-DNDEBUG` drops
 Eigen's and ProxSuite's debug asserts; `-ffp-contract=off` forbids fused
 multiply-adds, so the generated code computes bit for bit what CasADi's own
-evaluator (the Python controller) computes. With these portable flags the
-whole step reproduces the Python controller on ProxSuite's portable Python
-build to the last bit; `native=True` adds `-march=native` (wider Eigen
-vectors: faster on this CPU, not portable, and no longer bit-identical).
+evaluator (the Python controller) computes. With the active-set polish on
+both sides (`hopopt.hfa.allocation.polish_qp` and its C++ mirror) the step
+then matches the Python controller on any ProxSuite build to rounding
+(about 1e-13); `native=True` adds `-march=native` (wider Eigen vectors:
+faster on this CPU, not portable).
 The objcopy step points the allocation calls of the runtime object (those
 of the Eigen/ProxSuite code inlined into it) at the preallocated arena of
 `runtime/hfa_arena.h`, which keeps `hfa_step` off the heap (ProxSuite's

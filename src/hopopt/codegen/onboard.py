@@ -56,7 +56,7 @@ __all__ = [
     "read_outputs_file",
 ]
 
-ABI_VERSION = 1  # HFA_ABI_VERSION of hfa_runtime.hpp
+ABI_VERSION = 2  # HFA_ABI_VERSION of hfa_runtime.hpp
 
 HFA_OK, HFA_FAULT = 0, 1
 HFA_ERROR_TIME_DECREASED = -2
@@ -123,7 +123,7 @@ class HFAInputs(ctypes.Structure):
 _OUTPUT_INTS = (
     "phase", "touchdown", "liftoff", "stance_qp_status", "stance_qp_iterations", "propeller_qp_status",
     "propeller_qp_iterations", "torque_bound_active", "friction_bound_active", "thrust_bound_active",
-    "moment_saturated", "f_cz_scaled", "fault", "fault_code", "fallback", "heap_allocations",
+    "moment_saturated", "f_cz_scaled", "fault", "fault_code", "fallback", "heap_allocations", "polish_failed",
 )
 _OUTPUT_SCALARS = ("time_in_phase", "leg_length", "p_z", "E_sys", "f_cz_des", "f_cz_cmd", "foot_target_shrink")
 _OUTPUT_VECTORS = (

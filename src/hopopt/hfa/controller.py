@@ -44,8 +44,11 @@ the stance QP only if `solve_needed` (y = 0 if not run or failed),
 with tau_res = tau_des; then `hfa_propeller_qp_data(tau_res, R)`, the
 propeller QP (dt = 0 if failed) and `hfa_propeller_output(dt, R)`. QPs:
 ProxSuite dense, n = 2 / 3 variables, N + 3 / 4 inequality rows, eps_abs
-1e-9, eps_rel 0, warm start from the previous result, cold start
-(no initial guess) after a reset or a failure.
+1e-9, eps_rel 0, warm start from the previous result (ProxSuite's own
+iterate), cold start (no initial guess) after a reset or a failure; every
+solved QP is then polished (`hfa.allocation.polish_qp`: the exact optimum on
+the identified active set), and a rejected polish keeps ProxSuite's solution
+and sets `polish_failed`.
 
 Diagnostics: a flat dict with the same keys in every tick (`DIAGNOSTIC_KEYS`):
 ints for phase, flags and statuses (`QPStatus` values), floats, (3,) arrays
@@ -102,10 +105,11 @@ DIAGNOSTIC_KEYS: tuple[str, ...] = (
     "fault",  # int, safe actuation sent
     "fault_reason",  # str, "" without fault
     "fallback",  # int, a QP failed and its documented fallback was used
-    "solve_time_us",  # us, QP update + solve wall time of this tick (both QPs)
+    "solve_time_us",  # us, QP update + solve + polish wall time of this tick (both QPs)
     "stance_qp_time_us",  # us, of the stance QP (0 when not run)
     "propeller_qp_time_us",  # us, of the propeller QP (0 when not run)
     "step_time_us",  # us, wall time of step() up to the diagnostics
+    "polish_failed",  # int, a solved QP's polish was rejected: ProxSuite's own solution was used
 )
 
 
@@ -246,6 +250,7 @@ class HFAController:
         tau_b_des, tau_des, e_R, _, saturated = self._attitude(R, estimate.omega, self.roll_pitch_des, float(update.phase))
 
         stance_status, stance_iterations, stance_time_us, propeller_time_us, fallback = QPStatus.NOT_RUN, 0, 0.0, 0.0, False
+        polish_failed = False
         if stance:
             h_des = self.params.hfa.h_des if command.h_des is None else float(command.h_des)
             p_z = float(p_z)
@@ -258,6 +263,7 @@ class HFAController:
             stance_status, stance_iterations = leg.status, leg.iterations
             stance_time_us = leg.solve_time_us
             fallback = leg.fallback
+            polish_failed = leg.polish_failed
             shrink = 1.0
         else:
             p_z, E_sys, f_cz_des, f_cz_cmd, f_cz_scaled = 0.0, 0.0, 0.0, 0.0, False
@@ -279,6 +285,7 @@ class HFAController:
             thrust_active = rotor.thrust_bound_active
             propeller_time_us = rotor.solve_time_us
             fallback = fallback or rotor.fallback
+            polish_failed = polish_failed or rotor.polish_failed
         else:
             thrusts, tau_rotor = np.zeros(3), np.zeros(3)
             propeller_status, propeller_iterations, thrust_active = QPStatus.DISABLED, 0, False
@@ -323,6 +330,7 @@ class HFAController:
             "stance_qp_time_us": stance_time_us,
             "propeller_qp_time_us": propeller_time_us,
             "step_time_us": (time.perf_counter() - start) * 1e6,
+            "polish_failed": int(polish_failed),
         }
         return Actuation(tau_m=tau_m, thrusts=thrusts, diagnostics=diagnostics)
 
@@ -377,5 +385,6 @@ class HFAController:
             "stance_qp_time_us": 0.0,
             "propeller_qp_time_us": 0.0,
             "step_time_us": (time.perf_counter() - start) * 1e6,
+            "polish_failed": 0,
         }
         return Actuation(tau_m=zeros, thrusts=self._safe_thrusts.copy(), diagnostics=diagnostics)

@@ -3,11 +3,11 @@
 //
 // This file mirrors hopopt/hfa/controller.py (HFAController.step/_fault/reset),
 // hopopt/hfa/fsm.py (PhaseMachine.update) and hopopt/hfa/allocation.py
-// (_DenseQP.solve, StanceAllocator/PropellerAllocator.solve_unchecked) line by
-// line: every number comes from a generated Function, every branch reads the
+// (_DenseQP.solve, polish_qp, StanceAllocator/PropellerAllocator.solve_unchecked)
+// line by line: every number comes from a generated Function, every branch reads the
 // same flag with the same `>= 0.5` test, and the QPs see the same data, the
-// same settings and the same init / update / warm-start sequence. The API is
-// documented in hfa_runtime.hpp.
+// same settings and the same init / update / warm-start sequence, followed by
+// the same solution polish. The API is documented in hfa_runtime.hpp.
 //
 // No heap allocation after hfa_init: all buffers below are fixed-size members
 // of the workspace (sizes from hfa_config.h, checked against the generated
@@ -16,8 +16,9 @@
 // preallocated row-major matrices (ProxSuite's MatRef is row-major: a
 // column-major Map would make Eigen copy into a temporary), g/l/u are written
 // into ProxSuite's model directly (its update() copies them through heap
-// temporaries), and the small Eigen temporaries ProxSuite's own solver code
-// makes are served by the workspace's preallocated arena (hfa_arena.h).
+// temporaries), the small Eigen temporaries ProxSuite's own solver code
+// makes are served by the workspace's preallocated arena (hfa_arena.h), and
+// the polish uses fixed-maximum-size Eigen storage on the stack.
 
 #include "hfa_runtime.hpp"
 
@@ -27,6 +28,7 @@
 #include <cstddef>
 #include <new>
 
+#include <Eigen/LU>
 #include <proxsuite/proxqp/dense/dense.hpp>
 
 #include "hfa_arena.h"
@@ -70,13 +72,311 @@ void copy3(double* dst, const double* src) {
 
 void zero3(double* dst) { dst[0] = dst[1] = dst[2] = 0.0; }
 
+// ---------------------------------------------------------------------------
+// Solution polishing: hopopt.hfa.allocation.polish_qp / _polish, step for step
+// (same working-set rule, candidate order, independence test, drop/add
+// decisions and tolerances; see the Python docstring for the why). Only the
+// arithmetic of the KKT solve differs (Eigen's PartialPivLU here, LAPACK's
+// dgesv there: both LU with partial pivoting), so the two agree to rounding
+// times the KKT condition number (<= ~1e5 here). Everything lives in
+// fixed-size storage on the stack: no heap allocation.
+// ---------------------------------------------------------------------------
+
+constexpr int kMaxN = 3;  // variables of the larger QP (the rotor QP)
+constexpr int kMaxRows = kStanceNIn > kPropNIn ? kStanceNIn : kPropNIn;
+constexpr int kMaxKkt = 2 * kMaxN;  // n + at most n independent active rows
+static_assert(kStanceN <= kMaxN && kPropN <= kMaxN, "polish storage too small");
+
+// = hopopt.hfa.allocation.POLISH_PRIMAL_TOLERANCE / POLISH_DUAL_TOLERANCE /
+// POLISH_INDEPENDENCE_TOLERANCE (tests/test_codegen_onboard.py checks them).
+constexpr double kPolishPrimalTolerance = 1e-12;
+constexpr double kPolishDualTolerance = 1e-12;
+constexpr double kPolishIndependenceTolerance = 1e-6;
+
+using KktMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor, kMaxKkt, kMaxKkt>;
+using KktVector = Eigen::Matrix<double, Eigen::Dynamic, 1, Eigen::ColMajor, kMaxKkt, 1>;
+
+// Orthonormal basis of the working set's row space (modified Gram-Schmidt).
+struct RowBasis {
+  double q[kMaxN][kMaxN];
+  int size = 0;
+  int n = 0;
+
+  // _unit_residual: the unit residual of row i of C (norm `norm` > 0) against
+  // the basis in `out`; false when it keeps no more than the independence
+  // tolerance (dependent).
+  bool residual(const RowMat& C, int i, double norm, double* out) const {
+    double v[kMaxN];
+    for (int j = 0; j < n; ++j) v[j] = C(i, j) / norm;
+    for (int b = 0; b < size; ++b) {
+      double d = 0.0;
+      for (int j = 0; j < n; ++j) d += q[b][j] * v[j];
+      for (int j = 0; j < n; ++j) v[j] = v[j] - d * q[b][j];
+    }
+    double squares = 0.0;
+    for (int j = 0; j < n; ++j) squares += v[j] * v[j];
+    const double length = std::sqrt(squares);
+    if (!(length > kPolishIndependenceTolerance)) return false;
+    for (int j = 0; j < n; ++j) out[j] = v[j] / length;
+    return true;
+  }
+
+  void append(const double* unit) {
+    for (int j = 0; j < n; ++j) q[size][j] = unit[j];
+    ++size;
+  }
+};
+
+// polish_qp: exact optimum of min 1/2 x'Hx + g'x s.t. l <= Cx <= u from
+// ProxSuite's (x, z). Working-set row i with side s (+1 upper, -1 lower) is
+// a_i'x <= b_i with a_i = s C_i and multiplier w_i = s z_i >= 0. Everything
+// is stack storage of fixed maximum size.
+class Polisher {
+ public:
+  Polisher(const RowMat& H, const Vec& g, const RowMat& C, const Vec& l, const Vec& u)
+      : H_(H), g_(g), C_(C), l_(l), u_(u), n_(static_cast<int>(H.rows())), m_(static_cast<int>(C.rows())) {
+    basis_.n = n_;
+    for (int i = 0; i < m_; ++i) {
+      double squares = 0.0;
+      for (int j = 0; j < n_; ++j) squares += C_(i, j) * C_(i, j);
+      norms_[i] = std::sqrt(squares);
+    }
+    double g_max = 1.0;
+    for (int j = 0; j < n_; ++j) {
+      g_max = std::max(g_max, std::fabs(g_(j)));
+      minus_g_[j] = -g_(j);
+    }
+    dual_tolerance_ = kPolishDualTolerance * g_max;
+    budget_ = 4 * (n_ + m_);
+  }
+
+  // True with the polished point in x_out when accepted; x_out untouched otherwise.
+  bool run(const Vec& x, const Vec& z, double* x_out) {
+    // 1. working set by OSQP's rule (slack below the multiplier), largest |z| first
+    int candidate_row[kMaxRows], candidate_side[kMaxRows], n_candidates = 0;
+    double candidate_key[kMaxRows];
+    for (int i = 0; i < m_; ++i) {
+      double value = 0.0;
+      for (int j = 0; j < n_; ++j) value += C_(i, j) * x(j);
+      int side;
+      if (u_(i) - value < z(i)) {
+        side = 1;
+      } else if (value - l_(i) < -z(i)) {
+        side = -1;
+      } else {
+        continue;
+      }
+      if (!(norms_[i] > 0.0)) continue;
+      // insertion sort on (-|z_i|, i): i increases, so equal keys stay in index order
+      const double key = -std::fabs(z(i));
+      int at = n_candidates;
+      while (at > 0 && candidate_key[at - 1] > key) {
+        candidate_key[at] = candidate_key[at - 1];
+        candidate_row[at] = candidate_row[at - 1];
+        candidate_side[at] = candidate_side[at - 1];
+        --at;
+      }
+      candidate_key[at] = key;
+      candidate_row[at] = i;
+      candidate_side[at] = side;
+      ++n_candidates;
+    }
+    for (int c = 0; c < n_candidates && k_ < n_; ++c) {
+      const int i = candidate_row[c];
+      double unit[kMaxN];
+      if (basis_.residual(C_, i, norms_[i], unit)) {
+        basis_.append(unit);
+        working_row_[k_] = i;
+        working_side_[k_] = candidate_side[c];
+        ++k_;
+      }
+    }
+
+    double x_working[kMaxN], w[kMaxN];
+    bool ok = equality_qp(x_working, w);
+    while (ok) {
+      // 3. the most violated row (first one on ties); none beyond the tolerance: accept
+      double violation = -INFINITY;
+      int p = -1, side_p = 0;
+      for (int i = 0; i < m_; ++i) {
+        double value = 0.0;
+        for (int j = 0; j < n_; ++j) value += C_(i, j) * x_working[j];
+        const double over = value - u_(i), under = l_(i) - value;
+        if (over > violation) {
+          violation = over;
+          p = i;
+          side_p = 1;
+        }
+        if (under > violation) {
+          violation = under;
+          p = i;
+          side_p = -1;
+        }
+      }
+      if (violation <= kPolishPrimalTolerance) {
+        for (int j = 0; j < n_; ++j) x_out[j] = x_working[j];
+        return true;
+      }
+      if (!(norms_[p] > 0.0)) return false;  // a constant row out of its bounds
+      for (int j = 0; j < k_; ++j) {
+        if (working_row_[j] == p) return false;  // a working row out of its bound
+      }
+      // 4. Goldfarb-Idnani: raise w_p from 0 along the dual path keeping the
+      // working rows active; a working multiplier reaching 0 first leaves.
+      double a_p[kMaxN], minus_a_p[kMaxN], unit_p[kMaxN], zeros[kMaxN] = {};
+      for (int j = 0; j < n_; ++j) {
+        a_p[j] = side_p * C_(p, j);
+        minus_a_p[j] = -a_p[j];
+      }
+      bool independent_p = basis_.residual(C_, p, norms_[p], unit_p);
+      while (true) {
+        if (solves_ >= budget_) return false;
+        if (!solve_kkt(minus_a_p, zeros)) return false;
+        double d[kMaxN], r[kMaxN];
+        for (int j = 0; j < n_; ++j) d[j] = solution_(j);
+        for (int j = 0; j < k_; ++j) r[j] = working_side_[j] * solution_(n_ + j);
+        double a_d = 0.0;
+        for (int j = 0; j < n_; ++j) a_d += a_p[j] * d[j];
+        const double curvature = -a_d;  // d'Hd > 0 unless a_p depends on the working rows
+        const double t_full = independent_p && curvature > 0.0 ? violation / curvature : INFINITY;
+        double t_partial = INFINITY;
+        int blocking = -1;
+        for (int j = 0; j < k_; ++j) {
+          if (r[j] < 0.0) {
+            const double t = std::max(w[j], 0.0) / -r[j];
+            if (t < t_partial) {
+              t_partial = t;
+              blocking = j;
+            }
+          }
+        }
+        if (t_full == INFINITY && t_partial == INFINITY) return false;  // infeasible
+        if (t_partial < t_full) {
+          for (int j = 0; j < k_; ++j) w[j] = w[j] + t_partial * r[j];
+          violation -= t_partial * curvature;
+          remove(blocking, w);
+          if (!rebuild_basis()) return false;
+          independent_p = basis_.residual(C_, p, norms_[p], unit_p);
+          continue;
+        }
+        working_row_[k_] = p;
+        working_side_[k_] = side_p;
+        ++k_;
+        basis_.append(unit_p);
+        break;
+      }
+      ok = equality_qp(x_working, w);  // the exact point of the new working set
+    }
+    return false;
+  }
+
+ private:
+  // [H C_W'; C_W 0] [top; bottom unknowns] = [top; bottom] by LU with partial pivoting.
+  bool solve_kkt(const double* top, const double* bottom) {
+    ++solves_;
+    const int size = n_ + k_;
+    K_.setZero(size, size);
+    rhs_.resize(size);
+    for (int a = 0; a < n_; ++a) {
+      for (int b = 0; b < n_; ++b) K_(a, b) = H_(a, b);
+      rhs_(a) = top[a];
+    }
+    for (int j = 0; j < k_; ++j) {
+      const int i = working_row_[j];
+      for (int b = 0; b < n_; ++b) {
+        K_(n_ + j, b) = C_(i, b);
+        K_(b, n_ + j) = C_(i, b);
+      }
+      rhs_(n_ + j) = bottom[j];
+    }
+    const Eigen::PartialPivLU<KktMatrix> lu(K_);
+    solution_ = lu.solve(rhs_);
+    for (int a = 0; a < size; ++a) {
+      if (!std::isfinite(solution_(a))) return false;  // singular (dgesv's info != 0 in Python)
+    }
+    return true;
+  }
+
+  // 2. x and w of the equality-constrained QP on the working set, dropping the
+  // most wrong-signed multiplier (per unit row norm) until none is left.
+  bool equality_qp(double* x_working, double* w) {
+    while (solves_ < budget_) {
+      double bounds[kMaxN];
+      for (int j = 0; j < k_; ++j) bounds[j] = working_side_[j] > 0 ? u_(working_row_[j]) : l_(working_row_[j]);
+      if (!solve_kkt(minus_g_, bounds)) return false;
+      double worst = -dual_tolerance_;
+      int worst_j = -1;
+      for (int j = 0; j < k_; ++j) {
+        w[j] = working_side_[j] * solution_(n_ + j);
+        if (w[j] * norms_[working_row_[j]] < worst) {
+          worst = w[j] * norms_[working_row_[j]];
+          worst_j = j;
+        }
+      }
+      if (worst_j < 0) {
+        for (int j = 0; j < n_; ++j) x_working[j] = solution_(j);
+        return true;
+      }
+      remove(worst_j, w);
+      if (!rebuild_basis()) return false;
+    }
+    return false;
+  }
+
+  void remove(int j_remove, double* w) {
+    for (int j = j_remove; j + 1 < k_; ++j) {
+      working_row_[j] = working_row_[j + 1];
+      working_side_[j] = working_side_[j + 1];
+      w[j] = w[j + 1];
+    }
+    --k_;
+  }
+
+  // A subset of independent rows is independent (the residuals only grow):
+  // cannot fail but for round-off.
+  bool rebuild_basis() {
+    basis_.size = 0;
+    for (int j = 0; j < k_; ++j) {
+      double unit[kMaxN];
+      if (!basis_.residual(C_, working_row_[j], norms_[working_row_[j]], unit)) return false;
+      basis_.append(unit);
+    }
+    return true;
+  }
+
+  const RowMat& H_;
+  const Vec& g_;
+  const RowMat& C_;
+  const Vec& l_;
+  const Vec& u_;
+  const int n_, m_;
+  double norms_[kMaxRows];
+  double minus_g_[kMaxN];
+  double dual_tolerance_ = 0.0;
+  int budget_ = 0;
+  int solves_ = 0;
+  int working_row_[kMaxN] = {};
+  int working_side_[kMaxN] = {};
+  int k_ = 0;
+  RowBasis basis_;
+  KktMatrix K_;
+  KktVector rhs_, solution_;
+};
+
+bool polish_qp(const RowMat& H, const Vec& g, const RowMat& C, const Vec& l, const Vec& u, const Vec& x, const Vec& z,
+               double* x_out) {
+  Polisher polisher(H, g, C, l, u);
+  return polisher.run(x, z, x_out);
+}
+
 // A ProxSuite dense QP allocated once; init on the first solve, then update +
-// warm-started solve (hopopt.hfa.allocation._DenseQP).
+// warm-started solve, then polish_qp (hopopt.hfa.allocation._DenseQP).
 struct DenseQP {
   pq::dense::QP<double> qp;
   RowMat H, C;
   Vec g, l, u;
   bool initialized = false;
+  bool polish_failed = false;  // last solve: solved, but the polish was rejected
   int n, n_in;
 
   DenseQP(int n_, int n_in_, double eps_abs, int max_iter)
@@ -108,10 +408,12 @@ struct DenseQP {
     }
   }
 
-  // Returns true with x in `x_out` on success; status/iterations always set.
+  // Returns true with x in `x_out` on success (polished, or ProxSuite's own x
+  // with polish_failed set); status/iterations always set.
   bool solve(double* x_out, int* iterations) {
     const pq::dense::MatRef<double> H_ref(H), C_ref(C);
     const pq::dense::VecRef<double> g_ref(g), l_ref(l), u_ref(u);
+    polish_failed = false;
     if (initialized) {
       // The Python controller calls update(H=, g=, C=, l=, u=). ProxSuite's
       // update copies g, l and u through `.eval()`, which makes heap
@@ -141,7 +443,11 @@ struct DenseQP {
       initialized = false;  // do not warm-start from a failed solve
       return false;
     }
-    for (int i = 0; i < n; ++i) x_out[i] = qp.results.x(i);
+    // The warm start stays ProxSuite's own iterate (qp.results untouched), as in Python.
+    if (!polish_qp(H, g, C, l, u, qp.results.x, qp.results.z, x_out)) {
+      polish_failed = true;
+      for (int i = 0; i < n; ++i) x_out[i] = qp.results.x(i);
+    }
     return true;
   }
 };
@@ -339,6 +645,7 @@ int fault(hfa_workspace* ws, hfa_outputs_t* out, double t, int code, Clock::time
   out->fault_code = code;
   out->fallback = 0;
   out->heap_allocations = 0;
+  out->polish_failed = 0;
   out->solve_time_us = 0.0;
   out->stance_qp_time_us = 0.0;
   out->propeller_qp_time_us = 0.0;
@@ -386,6 +693,7 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
 
   int stance_status = HFA_QP_NOT_RUN, stance_iterations = 0;
   double stance_time_us = 0.0, propeller_time_us = 0.0;
+  bool polish_failed = false;
   bool fallback = false, f_cz_scaled = false, torque_active = false, friction_active = false;
   double p_z = 0.0, E_sys = 0.0, f_cz_des = 0.0, f_cz_cmd = 0.0, shrink = 1.0;
   const double* tau_m;
@@ -413,6 +721,7 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
       stance_time_us = elapsed_us(qp_start);
       if (ok) {
         stance_status = HFA_QP_SOLVED;
+        polish_failed = ws->stance.polish_failed;
         ws->y[0] = x[0];
         ws->y[1] = x[1];
       } else {
@@ -462,6 +771,7 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
     propeller_time_us = elapsed_us(qp_start);
     if (ok) {
       propeller_status = HFA_QP_SOLVED;
+      polish_failed = polish_failed || ws->propeller.polish_failed;
       copy3(ws->delta_t, x);
     } else {
       propeller_status = HFA_QP_FAILED;
@@ -513,6 +823,7 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
   out->fault_code = HFA_FAULT_NONE;
   out->fallback = fallback;
   out->heap_allocations = 0;
+  out->polish_failed = polish_failed;
   out->solve_time_us = stance_time_us + propeller_time_us;
   out->stance_qp_time_us = stance_time_us;
   out->propeller_qp_time_us = propeller_time_us;

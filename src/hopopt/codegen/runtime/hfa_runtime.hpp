@@ -12,10 +12,15 @@
  * `hopopt.hfa.HFAController` evaluates (parameters baked in as constants,
  * see hfa_config.h); both QPs are solved with ProxSuite's dense solver
  * (header-only, C++17) with the Python controller's settings, call sequence
- * and warm-start policy. Built with the portable flags below, the step
- * reproduces the Python controller bit for bit when Python runs ProxSuite's
- * portable build; against ProxSuite's AVX/FMA Python builds the last bits of
- * the QP iterates differ, so the results agree to the solver tolerance.
+ * and warm-start policy, and each solution is then polished exactly as in
+ * Python (hopopt.hfa.allocation.polish_qp: the exact optimum of the
+ * equality-constrained QP on the identified active set, a small dense KKT
+ * solve). The polish makes the QP solutions a deterministic function of the
+ * QP data, which the generated code computes bit for bit, so the step
+ * matches the Python controller to rounding (~1e-14 N, N m) whichever
+ * ProxSuite build Python runs (AVX512 / AVX2 / portable), although the
+ * solver's own iterates differ between builds (by up to 2e-4 N in the
+ * rotor QP's weakly determined collective thrust).
  *
  * Files in the output folder (all written by `hopopt codegen`):
  *   hfa_generated.c/.h  CasADi C code of the 10 HFA Functions (C99)
@@ -44,8 +49,8 @@
  * shared library (keep the objcopy step, or give ProxSuite a real-time
  * malloc). -ffp-contract=off keeps the compiler from fusing a*b+c into FMA
  * instructions, so the generated code computes bit for bit what CasADi's own
- * evaluator computes; with these portable flags the whole step reproduces the
- * Python controller running ProxSuite's portable (non-AVX) build exactly.
+ * evaluator computes (the QP data in particular, on which the polished
+ * solutions depend alone).
  *
  * Call sequence.
  *
@@ -85,13 +90,17 @@
  * PROXQP_SOLVED with a finite x gives f_xy = 0, a failed propeller QP
  * gives dt = 0 (T_base/3 per rotor); `fallback` = 1 and that QP restarts
  * cold at its next solve. A vertical force that alone breaks the torque limit
- * is scaled (f_cz_scaled = 1) and no stance QP is solved.
+ * is scaled (f_cz_scaled = 1) and no stance QP is solved. A solved QP whose
+ * polish is rejected (not primal feasible to 1e-12, wrong-signed
+ * multipliers, singular KKT system or the step budget spent: degenerate
+ * problems only) keeps ProxSuite's own solution and sets `polish_failed`.
  *
  * Real-time properties. hfa_init allocates everything: the workspace, the
  * CasADi work arrays sized by the generated *_work functions, both ProxSuite
  * dense QP objects, and an arena of HFA_ARENA_BYTES (64 KiB, -D to change;
  * the test sequences use about 100 bytes of it, see
- * hfa_memory_stats()).
+ * hfa_memory_stats()). The polish works on fixed-size stack storage (Eigen
+ * matrices of at most 6 x 6, PartialPivLU) and allocates nothing.
  * hfa_reset and hfa_step do not call the system allocator: the QP data are
  * written into preallocated row-major buffers handed to ProxSuite as
  * Eigen::Ref views (no copies), g/l/u go into ProxSuite's model directly
@@ -114,7 +123,7 @@ extern "C" {
 #endif
 
 /* Bump when a struct below changes layout; the Python wrapper checks it. */
-#define HFA_ABI_VERSION 1
+#define HFA_ABI_VERSION 2
 
 /* Return codes. */
 #define HFA_OK 0
@@ -185,6 +194,7 @@ typedef struct hfa_outputs {
   int fault_code;               /* HFA_FAULT_* */
   int fallback;                 /* a QP failed and its fallback was used */
   int heap_allocations;         /* system-allocator calls this step (arena full); 0 expected */
+  int polish_failed;            /* a solved QP's polish was rejected: ProxSuite's own solution used */
   double time_in_phase;         /* s */
   double leg_length;            /* m, ||p_foot|| */
   double p_z;                   /* m, CoM height above the foot (0 in flight) */
