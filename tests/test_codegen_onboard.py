@@ -282,7 +282,9 @@ def test_onboard_step_matches_python_controller(onboard_build, params, random_ev
     count = lambda key, value: sum(d[key] == value for d in statuses)  # noqa: E731
     assert count("phase", 1) > 800 and count("phase", 0) > 800
     assert count("touchdown", 1) > 20 and count("liftoff", 1) > 20
-    assert count("stance_qp_status", QPStatus.SOLVED) > 200 and count("stance_qp_status", QPStatus.SKIPPED) > 50
+    # (SKIPPED: zero vertical force only; a scaled vertical force is still allocated by the QP.)
+    assert count("stance_qp_status", QPStatus.SOLVED) > 200 and count("stance_qp_status", QPStatus.SKIPPED) >= 1
+    assert count("f_cz_scaled", 1) > 50
     assert count("stance_qp_status", QPStatus.FAILED) > 10 and count("propeller_qp_status", QPStatus.FAILED) > 10
     assert count("propeller_qp_status", QPStatus.DISABLED) > 100
     for key in ("torque_bound_active", "friction_bound_active", "thrust_bound_active", "moment_saturated", "f_cz_scaled", "fallback"):

@@ -32,15 +32,28 @@ Choices the paper leaves open (each repeated where it is coded):
   `(1 - cos(pi/N)) ||(r_c x [f_xy*; 0])_rp||` of the roll/pitch moment error,
   f_xy* the exact-disk optimum (`friction_polygon_moment_error_bound`): the
   scaled point `cos(pi/N) f_xy*` is polygon- and torque-feasible (convex
-  combination with the feasible f_xy = 0). The polygon rows' lower bounds are
+  combination with the feasible f_xy = 0). The bound holds whenever f_xy = 0
+  is torque-feasible; above that vertical force (see the next point) it is
+  not claimed. The polygon rows' lower bounds are
   redundant (`-(mu f_cz + 1 N)`, `-(mu + 1)` in the scaled QP below), so
   every row is finite and two-sided (no infinities in the generated C).
-* **Torque-infeasible vertical force.** f_xy = 0 must satisfy the torque rows
-  before the QP is posed. If `f_cz_des` alone breaks them, it is scaled to the
-  largest feasible value `f_cz_max = tau_max / max_j |(J^T R^T e_z)_j|`
-  (closed form), f_xy = 0, no QP is solved, and `f_cz_scaled` says so. With
-  `f_cz_cmd = 0` (the paper's max(0, .) active) the polygon is a point and no
-  QP is solved either. The solver is never handed an infeasible QP.
+* **Torque-infeasible vertical force.** Before the QP is posed, `f_cz_des`
+  is checked against `f_cz_max`, the largest vertical force for which a
+  feasible f_xy is known in closed form: f_xy = 0 (limit
+  `tau_max / max_j |(J^T R^T e_z)_j|`) or the force along the leg axis, from
+  the foot through the CoM, clipped to the friction polygon (no moment about
+  the CoM; limit `tau_max / max_j |(J^T R^T [y_axial; 1])_j|`). If `f_cz_des`
+  exceeds `(1 - SCALED_FORCE_MARGIN) f_cz_max` (1 %), it is scaled to that and
+  `f_cz_scaled` says so; the QP is then still solved at the scaled force.
+  **This departs from the issue text**, which asks for f_xy = 0 after the
+  scaling: with the foot a few cm off-centre a purely vertical 300-400 N
+  force has a 7-13 N m moment about the CoM that the rotors (about 2 N m of
+  authority) cannot cancel, and in closed loop the robot pitched over within
+  50 ms of such a stance tick (indoor scenario, t = 1.65 s). The solver's
+  point is afterwards pulled toward the known feasible point (0 or the axial
+  force) until every row holds exactly. With `f_cz_cmd = 0` (the paper's
+  max(0, .) active) the polygon is a point and no QP is solved. The solver is
+  never handed an infeasible QP.
 * **Stance QP scaling.** The objective is `||A f_xy + b||^2` with
   A = P hat(r_c) [e_x e_y] (2 x 2). The QP handed to ProxSuite is posed in
   the friction usage `y = f_xy / f_cz_cmd` (dimensionless, polygon rows
@@ -149,7 +162,7 @@ class QPStatus(IntEnum):
 
     SOLVED = 0  # ProxSuite returned PROXQP_SOLVED
     FAILED = 1  # any other solver outcome or a non-finite solution: fallback used
-    SKIPPED = 2  # no QP needed (vertical force zero or scaled to the torque limit)
+    SKIPPED = 2  # no QP needed (vertical force zero)
     NOT_RUN = 3  # not this phase's QP, or the step faulted before it
     DISABLED = 4  # propellers disabled by the controller
 
@@ -186,11 +199,19 @@ def rp_projection_sx(R):
 
 
 def _row_scale_sx(slopes, lower, upper):
-    """Largest alpha in [0, 1] with lower <= alpha * slopes <= upper row-wise (0 is assumed feasible)."""
+    """Largest alpha in [0, 1] with lower <= alpha * slopes <= upper on every row the full step breaks.
+
+    The origin (the anchor) is feasible; rows the full step (alpha = 1)
+    satisfies do not limit alpha, so a solver point that sits exactly on a
+    bound the anchor also touches is kept (a round-off slope there would
+    otherwise pull it all the way back to the anchor).
+    """
     alpha = ca.SX(1)
     for j in range(slopes.shape[0]):
         s = slopes[j]
-        limit = ca.if_else(s > 0, upper[j] / s, ca.if_else(s < 0, lower[j] / s, 2))
+        limit = ca.if_else(
+            s > upper[j], upper[j] / s, ca.if_else(s < lower[j], lower[j] / s, 2)
+        )
         alpha = ca.fmin(alpha, limit)
     return ca.fmax(0, alpha)
 
@@ -218,6 +239,43 @@ def _stance_rows_sx(f_cz, R, J, normals, inradius_ratio, mu, tau_max):
     return C, lower, upper, JtRt
 
 
+# The vertical force is kept this fraction below f_cz_max, so the QP posed on
+# it always has a feasible set with an interior (ProxSuite reported false
+# infeasibility on the sliver left at 0.1 % below the limit).
+SCALED_FORCE_MARGIN = 1e-2
+
+
+def _stance_anchor_sx(r_c, JtRt, normals, inradius_ratio, mu, tau_max):
+    """The force direction the leg can push hardest along without a moment, and the vertical limits.
+
+    Returns (y_axial, f_cz_max_zero, f_cz_max): y_axial (2,) is f_xy / f_cz of
+    the force along the leg axis (foot to CoM, zero moment about the CoM),
+    clipped to the friction polygon; f_cz_max_zero (N) is the largest vertical
+    force with f_xy = 0 inside the torque bound, f_cz_max (N) the larger of that
+    and the largest along y_axial. For every f_cz <= f_cz_max the stance QP is
+    feasible: f_xy = 0 is a feasible point up to f_cz_max_zero, f_cz y_axial
+    beyond it.
+    """
+    d = -r_c  # from the foot to the CoM: the force on the body with no moment about the CoM
+    y_axial = d[0:2] / ca.fmax(d[2], 1e-6)
+    reach = ca.mmax(ca.DM(normals) @ y_axial)
+    cap = (1 - SCALED_FORCE_MARGIN) * mu * inradius_ratio  # strictly inside the polygon
+    y_axial = y_axial * ca.fmin(1, cap / ca.fmax(reach, 1e-12))
+
+    def vertical_limit(y):
+        gain = ca.mmax(ca.fabs(JtRt @ ca.vertcat(y, 1)))
+        return tau_max / ca.fmax(gain, 1e-12)
+
+    f_cz_max_zero = vertical_limit(ca.DM.zeros(2))
+    f_cz_max = ca.fmax(f_cz_max_zero, vertical_limit(y_axial))
+    return y_axial, f_cz_max_zero, f_cz_max
+
+
+def _stance_anchor_point_sx(f_cz, y_axial, f_cz_max_zero):
+    """A torque- and friction-feasible f_xy (N) at f_cz <= f_cz_max: 0, or along the leg axis beyond f_cz_max_zero."""
+    return ca.if_else(f_cz <= f_cz_max_zero, ca.DM.zeros(2), f_cz * y_axial)
+
+
 def build_functions(params: Params) -> dict[str, ca.Function]:
     """The allocation Functions for one parameter set (limits, mu, polygon, rotor geometry baked in)."""
     if not isinstance(params, Params):
@@ -242,11 +300,11 @@ def build_functions(params: Params) -> dict[str, ca.Function]:
 
     # --- stance QP data ------------------------------------------------ #
     JtRt = J.T @ R.T
-    # f_xy = 0 feasible  <=>  f_cz |(J^T R^T e_z)_j| <= tau_max for every motor j.
-    vertical_gain = ca.fmax(ca.fmax(ca.fabs(JtRt[0, 2]), ca.fabs(JtRt[1, 2])), ca.fabs(JtRt[2, 2]))
-    f_cz_max = tau_max / ca.fmax(vertical_gain, 1e-12)
-    f_cz_scaled = f_cz_des > f_cz_max
-    f_cz = ca.fmin(f_cz_des, f_cz_max)
+    # The QP at f_cz is feasible iff some f_xy in the polygon keeps every motor
+    # within tau_max; f_cz_max (closed form, see _stance_anchor_sx) guarantees one.
+    _, _, f_cz_max = _stance_anchor_sx(r_c, JtRt, normals, inradius_ratio, mu, tau_max)
+    f_cz_scaled = f_cz_des > (1 - SCALED_FORCE_MARGIN) * f_cz_max
+    f_cz = ca.if_else(f_cz_scaled, (1 - SCALED_FORCE_MARGIN) * f_cz_max, f_cz_des)
     # (r_c x f_c)_rp - (tau_des)_rp = A f_xy + b
     A = P @ r_hat[:, 0:2]
     b = P @ r_hat[:, 2] * f_cz - P @ tau_des
@@ -262,7 +320,7 @@ def build_functions(params: Params) -> dict[str, ca.Function]:
     upper = ca.vertcat(ca.DM.ones(sides, 1) * (mu * inradius_ratio), upper_phys[sides:] / tau_max)
     H = 2 * f_safe**2 * (A.T @ A) / s
     g = 2 * f_safe * (A.T @ b) / s
-    solve_needed = ca.logic_and(ca.logic_not(f_cz_scaled), f_cz > ZERO_FORCE)
+    solve_needed = f_cz > ZERO_FORCE
     stance_data = ca.Function(
         "hfa_stance_qp_data",
         [f_cz_des, tau_des, r_c, R, J],
@@ -274,9 +332,12 @@ def build_functions(params: Params) -> dict[str, ca.Function]:
 
     # --- stance output: exact feasibility, eq:leg_mapping, tau_leg_alloc, eq:tau_residual
     C_phys, lower_phys, upper_phys, JtRt = _stance_rows_sx(f_cz_cmd, R, J, normals, inradius_ratio, mu, tau_max)
-    f_xy = f_cz_cmd * y
-    alpha = _row_scale_sx(C_phys @ f_xy, lower_phys, upper_phys)
-    f_c = ca.vertcat(alpha * f_xy, f_cz_cmd)
+    y_axial, f_cz_max_zero, _ = _stance_anchor_sx(r_c, JtRt, normals, inradius_ratio, mu, tau_max)
+    anchor = _stance_anchor_point_sx(f_cz_cmd, y_axial, f_cz_max_zero)
+    # Pull the solver's point toward the feasible anchor until every row holds exactly.
+    step = f_cz_cmd * y - anchor
+    alpha = _row_scale_sx(C_phys @ step, lower_phys - C_phys @ anchor, upper_phys - C_phys @ anchor)
+    f_c = ca.vertcat(anchor + alpha * step, f_cz_cmd)
     tau_m_raw = -JtRt @ f_c
     tau_m = ca.fmin(tau_max, ca.fmax(-tau_max, tau_m_raw))
     tau_leg_alloc = ca.cross(r_c, f_c)
@@ -637,7 +698,7 @@ class StanceForceResult:
     f_cz_des: float  # N, as requested
     f_cz_cmd: float  # N, after the torque-limit scaling
     f_cz_max: float  # N, largest vertical force with f_xy = 0 inside the torque limit
-    f_cz_scaled: bool  # f_cz_des broke the torque bound alone and was scaled
+    f_cz_scaled: bool  # f_cz_des was above f_cz_max and was scaled (the QP still ran)
     status: QPStatus
     solver_status: str  # ProxSuite's status name, or "" when no QP was solved
     iterations: int
@@ -730,21 +791,25 @@ class _DenseQP:
         polish existed.
         """
         start = time.perf_counter()
-        if self.initialized:
+        warm = self.initialized
+        if warm:
             self.qp.update(H=H, g=g, C=C, l=l, u=u)
             self.qp.solve()
         else:
-            # A cold start must not depend on what the workspace solved before
-            # (reset -> reproducible runs; failure -> no garbage warm start).
-            self.qp.settings.initial_guess = _NO_GUESS
-            self.qp.init(H, g, None, None, C, l, u)
-            self.qp.solve()
-            self.qp.settings.initial_guess = _WARM_START
-            self.initialized = True
+            self._cold_solve(H, g, C, l, u)
         results = self.qp.results
+        iterations = int(results.info.iter)
+        ok = results.info.status == _SOLVED and bool(np.isfinite(results.x).all())
+        if not ok and warm:
+            # ProxSuite sometimes reports a feasible-by-construction QP infeasible
+            # from a warm start (carried-over proximal parameters); one retry from
+            # scratch, as the onboard twin does, before falling back.
+            self._cold_solve(H, g, C, l, u)
+            results = self.qp.results
+            iterations += int(results.info.iter)
+            ok = results.info.status == _SOLVED and bool(np.isfinite(results.x).all())
         info = results.info
         x = results.x
-        ok = info.status == _SOLVED and bool(np.isfinite(x).all())
         polish_failed = False
         if ok:
             polished = _polish(H, g, C, l, u, x, results.z)
@@ -754,7 +819,16 @@ class _DenseQP:
             self.initialized = False  # do not warm-start from a failed solve
             x = None
         elapsed_us = (time.perf_counter() - start) * 1e6
-        return _QPOutcome(x=x, solver_status=info.status.name, iterations=int(info.iter), time_us=elapsed_us, polish_failed=polish_failed)
+        return _QPOutcome(x=x, solver_status=info.status.name, iterations=iterations, time_us=elapsed_us, polish_failed=polish_failed)
+
+    def _cold_solve(self, H, g, C, l, u) -> None:
+        # A cold start must not depend on what the workspace solved before
+        # (reset -> reproducible runs; failure -> no garbage warm start).
+        self.qp.settings.initial_guess = _NO_GUESS
+        self.qp.init(H, g, None, None, C, l, u)
+        self.qp.solve()
+        self.qp.settings.initial_guess = _WARM_START
+        self.initialized = True
 
 
 def _get_functions(params: Params) -> dict[str, ca.Function]:

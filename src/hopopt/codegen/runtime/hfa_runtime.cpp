@@ -410,11 +410,30 @@ struct DenseQP {
 
   // Returns true with x in `x_out` on success (polished, or ProxSuite's own x
   // with polish_failed set); status/iterations always set.
+  bool solved() const {
+    bool ok = qp.results.info.status == pq::QPSolverOutput::PROXQP_SOLVED;
+    for (int i = 0; ok && i < n; ++i) ok = std::isfinite(qp.results.x(i));
+    return ok;
+  }
+
+  void cold_solve(const pq::dense::MatRef<double>& H_ref, const pq::dense::VecRef<double>& g_ref,
+                  const pq::dense::MatRef<double>& C_ref, const pq::dense::VecRef<double>& l_ref,
+                  const pq::dense::VecRef<double>& u_ref) {
+    // A cold start must not depend on what the workspace solved before
+    // (reset -> reproducible runs; failure -> no garbage warm start).
+    qp.settings.initial_guess = pq::InitialGuessStatus::NO_INITIAL_GUESS;
+    qp.init(H_ref, g_ref, proxsuite::nullopt, proxsuite::nullopt, C_ref, l_ref, u_ref);
+    qp.solve();
+    qp.settings.initial_guess = pq::InitialGuessStatus::WARM_START_WITH_PREVIOUS_RESULT;
+    initialized = true;
+  }
+
   bool solve(double* x_out, int* iterations) {
     const pq::dense::MatRef<double> H_ref(H), C_ref(C);
     const pq::dense::VecRef<double> g_ref(g), l_ref(l), u_ref(u);
     polish_failed = false;
-    if (initialized) {
+    const bool warm = initialized;
+    if (warm) {
       // The Python controller calls update(H=, g=, C=, l=, u=). ProxSuite's
       // update copies g, l and u through `.eval()`, which makes heap
       // temporaries; writing them into the model directly is exactly what
@@ -428,17 +447,17 @@ struct DenseQP {
                 proxsuite::nullopt);
       qp.solve();
     } else {
-      // A cold start must not depend on what the workspace solved before
-      // (reset -> reproducible runs; failure -> no garbage warm start).
-      qp.settings.initial_guess = pq::InitialGuessStatus::NO_INITIAL_GUESS;
-      qp.init(H_ref, g_ref, proxsuite::nullopt, proxsuite::nullopt, C_ref, l_ref, u_ref);
-      qp.solve();
-      qp.settings.initial_guess = pq::InitialGuessStatus::WARM_START_WITH_PREVIOUS_RESULT;
-      initialized = true;
+      cold_solve(H_ref, g_ref, C_ref, l_ref, u_ref);
     }
     *iterations = static_cast<int>(qp.results.info.iter);
-    bool ok = qp.results.info.status == pq::QPSolverOutput::PROXQP_SOLVED;
-    for (int i = 0; ok && i < n; ++i) ok = std::isfinite(qp.results.x(i));
+    bool ok = solved();
+    if (!ok && warm) {
+      // ProxSuite sometimes reports a feasible-by-construction QP infeasible
+      // from a warm start; one retry from scratch, exactly as in Python.
+      cold_solve(H_ref, g_ref, C_ref, l_ref, u_ref);
+      *iterations += static_cast<int>(qp.results.info.iter);
+      ok = solved();
+    }
     if (!ok) {
       initialized = false;  // do not warm-start from a failed solve
       return false;
