@@ -46,6 +46,7 @@ from hopopt.hfa.allocation import (
     EPS_ABS,
     POLISH_DUAL_TOLERANCE,
     POLISH_INDEPENDENCE_TOLERANCE,
+    INFEASIBILITY_TOLERANCE,
     POLISH_PRIMAL_TOLERANCE,
 )
 from hopopt.interface import Command, Controller, StateEstimate
@@ -340,6 +341,7 @@ def test_polish_constants_are_the_python_ones(onboard_build):
     assert constant("kPolishPrimalTolerance") == POLISH_PRIMAL_TOLERANCE
     assert constant("kPolishDualTolerance") == POLISH_DUAL_TOLERANCE
     assert constant("kPolishIndependenceTolerance") == POLISH_INDEPENDENCE_TOLERANCE
+    assert constant("kInfeasibilityTolerance") == INFEASIBILITY_TOLERANCE
 
 
 def test_time_going_backwards_raises_like_python(onboard_build, params, random_events):

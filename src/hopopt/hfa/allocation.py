@@ -150,6 +150,9 @@ ACTIVE_TOLERANCE = 1e-6
 # Below this vertical force (N) the friction polygon is a point: f_xy = 0, no QP.
 ZERO_FORCE = 1e-9
 
+# ProxSuite's primal/dual infeasibility thresholds for the HFA QPs (see _DenseQP).
+INFEASIBILITY_TOLERANCE = 1e-12
+
 # Solver settings: a tight absolute tolerance (the QPs are 2- and 3-variable
 # problems with O(1..100) data, so this costs few iterations) and an iteration
 # cap far above the few tens the warm-started solves take.
@@ -777,6 +780,11 @@ class _DenseQP:
         self.qp.settings.max_iter = int(max_iter)
         self.qp.settings.initial_guess = _WARM_START
         self.qp.settings.verbose = False
+        # Both QPs are feasible by construction (the stance QP through its anchor,
+        # the propeller QP at delta_t = 0): ProxSuite's infeasibility tests (1e-4
+        # by default) only misfire on them, on thin feasible sets near the limits.
+        self.qp.settings.eps_primal_inf = INFEASIBILITY_TOLERANCE
+        self.qp.settings.eps_dual_inf = INFEASIBILITY_TOLERANCE
         self.initialized = False
 
     def reset(self) -> None:

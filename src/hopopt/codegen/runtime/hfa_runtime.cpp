@@ -92,6 +92,8 @@ static_assert(kStanceN <= kMaxN && kPropN <= kMaxN, "polish storage too small");
 constexpr double kPolishPrimalTolerance = 1e-12;
 constexpr double kPolishDualTolerance = 1e-12;
 constexpr double kPolishIndependenceTolerance = 1e-6;
+// = hopopt.hfa.allocation.INFEASIBILITY_TOLERANCE (ProxSuite's eps_primal_inf / eps_dual_inf).
+constexpr double kInfeasibilityTolerance = 1e-12;
 
 using KktMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor, kMaxKkt, kMaxKkt>;
 using KktVector = Eigen::Matrix<double, Eigen::Dynamic, 1, Eigen::ColMajor, kMaxKkt, 1>;
@@ -386,6 +388,8 @@ struct DenseQP {
     qp.settings.max_iter = max_iter;
     qp.settings.initial_guess = pq::InitialGuessStatus::WARM_START_WITH_PREVIOUS_RESULT;
     qp.settings.verbose = false;
+    qp.settings.eps_primal_inf = kInfeasibilityTolerance;  // as in Python: feasible by construction
+    qp.settings.eps_dual_inf = kInfeasibilityTolerance;
     H.setZero();
     C.setZero();
     g.setZero();
