@@ -114,6 +114,7 @@ import numpy as np
 import proxsuite
 from scipy.linalg.lapack import dgesv as _dgesv
 
+from hopopt.checks import finite_matrix, finite_vector
 from hopopt.hfa.planner import BufferedFunction
 from hopopt.models.rotors import Rotors
 from hopopt.models.so3 import hat_sx
@@ -856,24 +857,6 @@ def _get_functions(params: Params) -> dict[str, ca.Function]:
 _FUNCTION_CACHE: dict[int, tuple[Params, dict[str, ca.Function]]] = {}
 
 
-def _check_vector(name: str, value, n: int) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
-    if array.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},) (got {array.shape})")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be finite (got {array})")
-    return array
-
-
-def _check_matrix(name: str, value) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
-    if array.shape != (3, 3):
-        raise ValueError(f"{name} must have shape (3, 3) (got {array.shape})")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be finite")
-    return array
-
-
 def _check_params(params) -> Params:
     if not isinstance(params, Params):
         raise TypeError(f"params must be hopopt.params.Params, as returned by hopopt.params.load() (got {type(params).__name__})")
@@ -915,10 +898,10 @@ class StanceAllocator:
             raise ValueError(f"f_cz_des must be finite and non-negative (got {f_cz_des!r})")
         return self.solve_unchecked(
             float(f_cz_des),
-            _check_vector("tau_des", tau_des, 3),
-            _check_vector("r_c", r_c, 3),
-            _check_matrix("R", R),
-            _check_matrix("J", J),
+            finite_vector("tau_des", tau_des, 3),
+            finite_vector("r_c", r_c, 3),
+            finite_matrix("R", R),
+            finite_matrix("J", J),
         )
 
     def solve_unchecked(self, f_cz_des: float, tau_des, r_c, R, J) -> StanceForceResult:
@@ -979,7 +962,7 @@ class PropellerAllocator:
 
     def solve(self, tau_res, R) -> PropellerResult:
         """Thrusts for the residual moment tau_res (3,) N m (world frame) at attitude R (3, 3)."""
-        return self.solve_unchecked(_check_vector("tau_res", tau_res, 3), _check_matrix("R", R))
+        return self.solve_unchecked(finite_vector("tau_res", tau_res, 3), finite_matrix("R", R))
 
     def solve_unchecked(self, tau_res, R) -> PropellerResult:
         """`solve` without the input checks (the controller's hot path)."""
@@ -1022,6 +1005,6 @@ def propeller_residual(tau_res, R, params: Params) -> PropellerResult:
 
 def flight_allocation(tau_des, R, params: Params) -> FlightAllocationResult:
     """Flight: f_c = 0, so tau_leg_alloc = 0 and the rotors take tau_res = tau_des around T_base."""
-    tau_des = _check_vector("tau_des", tau_des, 3)
+    tau_des = finite_vector("tau_des", tau_des, 3)
     propeller = PropellerAllocator(_check_params(params)).solve(tau_des, R)
     return FlightAllocationResult(f_c=np.zeros(3), tau_leg_alloc=np.zeros(3), tau_res=tau_des.copy(), propeller=propeller)

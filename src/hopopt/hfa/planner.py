@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from hopopt.checks import finite_matrix, finite_vector
 from hopopt.models._casadi import BufferedFunction
 from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.models.so3 import attitude_error_sx, rpy_to_R_sx
@@ -210,24 +211,6 @@ def lift_to_sphere_sx(r_xy, l0: float):
 # --------------------------------------------------------------------------- #
 
 
-def _vector(name: str, value, n: int) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
-    if array.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},) (got {array.shape})")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be finite (got {array})")
-    return array
-
-
-def _matrix(name: str, value) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
-    if array.shape != (3, 3):
-        raise ValueError(f"{name} must have shape (3, 3) (got {array.shape})")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be finite")
-    return array
-
-
 def _scalar(name: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise TypeError(f"{name} must be a real number (got {type(value).__name__})")
@@ -369,7 +352,7 @@ class HFAPlanner:
 
     def leg_state(self, q, R) -> LegState:
         """Foot position, Jacobian, leg length, world moment arm r_c and CoM height above the foot."""
-        out = self._buffered["hfa_leg_state"](_vector("q", q, 3), _matrix("R", R))
+        out = self._buffered["hfa_leg_state"](finite_vector("q", q, 3), finite_matrix("R", R))
         return LegState(p_foot=out[0].copy(), J=out[1].copy(), l=float(out[2]), r_c=out[3].copy(), p_z=float(out[4]))
 
     def vertical_force(self, p_z, v_z, h_des=None) -> VerticalForce:
@@ -388,7 +371,7 @@ class HFAPlanner:
         if isinstance(phase, bool) or phase not in (0, 1):
             raise ValueError(f"phase must be 0 (flight) or 1 (stance) (got {phase!r})")
         out = self._buffered["hfa_attitude_moment"](
-            _matrix("R", R), _vector("omega", omega, 3), _vector("roll_pitch_des", roll_pitch_des, 2), float(int(phase))
+            finite_matrix("R", R), finite_vector("omega", omega, 3), finite_vector("roll_pitch_des", roll_pitch_des, 2), float(int(phase))
         )
         return AttitudeMoment(
             tau_b_des=out[0].copy(), tau_des=out[1].copy(), e_R=out[2].copy(), R_des=out[3].copy(), saturated=bool(out[4] >= 0.5)
@@ -396,7 +379,7 @@ class HFAPlanner:
 
     def foot_target(self, v_xy, v_xy_des, R) -> FootTarget:
         """`eq:s2s_raibert` from world-frame horizontal velocities (m/s), the 3D target and its IK."""
-        out = self._buffered["hfa_foot_target"](_vector("v_xy", v_xy, 2), _vector("v_xy_des", v_xy_des, 2), _matrix("R", R))
+        out = self._buffered["hfa_foot_target"](finite_vector("v_xy", v_xy, 2), finite_vector("v_xy_des", v_xy_des, 2), finite_matrix("R", R))
         return FootTarget(
             r_td_xy=out[0].copy(),
             r_td_xy_clipped=out[1].copy(),
@@ -409,5 +392,5 @@ class HFAPlanner:
 
     def flight_joint_torques(self, q_des, q, qd) -> np.ndarray:
         """Flight joint PD toward q_des (rad): (3,) N m, clipped to +-tau_max."""
-        out = self._buffered["hfa_flight_joint_pd"](_vector("q_des", q_des, 3), _vector("q", q, 3), _vector("qd", qd, 3))
+        out = self._buffered["hfa_flight_joint_pd"](finite_vector("q_des", q_des, 3), finite_vector("q", q, 3), finite_vector("qd", qd, 3))
         return out[0].copy()

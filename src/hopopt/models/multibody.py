@@ -81,6 +81,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from hopopt.checks import finite_vector
 from hopopt.models.leg3rsr import Leg3RSR, WorkspaceError, chain_frames
 from hopopt.params import Params
 
@@ -221,15 +222,6 @@ def _rod_inertia(mass: float, start: np.ndarray, end: np.ndarray, radius: float)
 def _shift_to_point(mass: float, com: np.ndarray, inertia_com: np.ndarray) -> np.ndarray:
     """Parallel-axis theorem: rotational inertia about the origin of the frame of `com`."""
     return inertia_com + mass * (float(com @ com) * np.eye(3) - np.outer(com, com))
-
-
-def _check_vector(name: str, value, n: int) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
-    if array.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},) (got {array.shape})")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be finite (got {array})")
-    return array
 
 
 def _check_rotation(name: str, value) -> np.ndarray:
@@ -507,7 +499,7 @@ class MultibodyRobot:
     # ------------------------------------------------------------------ #
 
     def _check_q(self, q) -> np.ndarray:
-        q = _check_vector("q_pin", q, self.model.nq)
+        q = finite_vector("q_pin", q, self.model.nq)
         for name, idx in (("base", self.layout.base_quaternion_q), ("knee_1", self.layout.knee_quaternion_q)):
             norm = np.linalg.norm(q[list(idx)])
             if abs(norm - 1) > 1e-6:
@@ -515,7 +507,7 @@ class MultibodyRobot:
         return q
 
     def _check_v(self, v) -> np.ndarray:
-        return _check_vector("v_pin", v, self.model.nv)
+        return finite_vector("v_pin", v, self.model.nv)
 
     def hip_angles(self, q_pin) -> np.ndarray:
         """The paper's q (3,) rad from a Pinocchio configuration."""
@@ -623,8 +615,8 @@ class MultibodyRobot:
         workspace (foot not reachable, or not on the knee-outward branch that
         `Leg3RSR.ik` returns), ValueError when Newton fails.
         """
-        q_hip = _check_vector("q_hip", q_hip, 3)
-        position = _check_vector("base_position", base_position, 3)
+        q_hip = finite_vector("q_hip", q_hip, 3)
+        position = finite_vector("base_position", base_position, 3)
         rotation = np.eye(3) if base_rotation is None else _check_rotation("base_rotation", base_rotation)
         leg = self.leg
         knees = leg.knees(q_hip)
