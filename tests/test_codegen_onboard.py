@@ -477,3 +477,24 @@ def test_build_and_export_reject_bad_folders(tmp_path, params):
     (tmp_path / "file").write_text("x")
     with pytest.raises(ValueError, match="not a folder"):
         export_onboard(params, tmp_path / "file")
+
+
+def test_software_in_the_loop_indoor_matches_python_hfa(onboard_build, params):
+    """`--controller hfa-onboard` on `indoor`: the state trace matches the Python HFA's to 1e-6 over 2 s."""
+    from hopopt.analysis.metrics import summarize
+    from hopopt.hfa import HFAController
+    from hopopt.sim import simulate
+
+    python_run = simulate(params, "indoor", HFAController(params), duration=2.0, progress=False)
+    onboard_run = simulate(
+        params, "indoor", OnboardHFAController(params, build_dir=onboard_build.out_dir), duration=2.0, progress=False
+    )
+    for signal in ("p", "v", "R", "omega", "q", "qd"):
+        gap = np.max(np.abs(python_run.log[signal] - onboard_run.log[signal]))
+        assert gap <= 1e-6, f"{signal} differs by {gap:.3e}"
+    assert np.array_equal(python_run.log["phase"], onboard_run.log["phase"])
+    a, b = summarize(python_run.log, params), summarize(onboard_run.log, params)
+    for key in ("hops", "fell", "events"):
+        assert a[key] == b[key], key
+    for key in ("peak_compression_mm", "roll_std_deg", "pitch_std_deg", "apex_height_mean_m"):
+        assert a[key] == pytest.approx(b[key], abs=1e-6), key
