@@ -15,6 +15,7 @@ from scipy.optimize import minimize
 from hopopt import params as hopopt_params
 from hopopt.hfa.allocation import (
     EPS_ABS,
+    INFEASIBILITY_TOLERANCE,
     POLISH_PRIMAL_TOLERANCE,
     PropellerAllocator,
     QPStatus,
@@ -413,10 +414,12 @@ _FUNCTIONS = build_functions(_PARAMS)
 
 
 def _proxsuite(H, g, C, l, u, eps_abs):
-    """A fresh ProxSuite dense solve (no warm start): x, z (ProxSuite's sign convention) and the status."""
+    """A fresh ProxSuite dense solve (no warm start, the allocator's settings): x, z (ProxSuite's signs), status."""
     qp = proxsuite.proxqp.dense.QP(H.shape[0], 0, C.shape[0])
     qp.settings.eps_abs = eps_abs
     qp.settings.eps_rel = 0.0
+    qp.settings.eps_primal_inf = INFEASIBILITY_TOLERANCE
+    qp.settings.eps_dual_inf = INFEASIBILITY_TOLERANCE
     qp.init(H, g, None, None, C, l, u)
     qp.solve()
     return qp.results.x.copy(), qp.results.z.copy(), qp.results.info.status
