@@ -283,6 +283,17 @@ class _ContactResets:
     `_contact_force(state, u) -> f_c (3,)`, `_guard_count_flight`.
     """
 
+    @staticmethod
+    def _update_slip_reference(state: HybridState, out: StepOutput) -> None:
+        """In slip, keep the sliding direction of the foot (tangent part of its velocity, aux[6:9])."""
+        if state.mode in (ContactMode.RIGID_SLIP, ContactMode.COMPLIANT_SLIP):
+            u_foot = out.aux[6:9]
+            n = state.frame.normal
+            u_t = u_foot - (u_foot @ n) * n
+            speed = float(np.linalg.norm(u_t))
+            if speed > 10 * SLIP_REGULARIZATION:
+                state.s_ref = u_t / speed
+
     terrain: TerrainField
 
     def _build_events(self):
@@ -748,13 +759,7 @@ class SRBPlant(_ContactResets):
         Returns False: the state is exactly the step's end point (the integrator may reuse its guards).
         """
         state.x[:] = out.x
-        if state.mode in (ContactMode.RIGID_SLIP, ContactMode.COMPLIANT_SLIP):
-            u_foot = out.aux[6:9]
-            n = state.frame.normal
-            u_t = u_foot - (u_foot @ n) * n
-            speed = float(np.linalg.norm(u_t))
-            if speed > 10 * SLIP_REGULARIZATION:
-                state.s_ref = u_t / speed
+        self._update_slip_reference(state, out)
         return False
 
     def max_step(self, state: HybridState) -> float:
@@ -1149,13 +1154,7 @@ class MultibodyPlant(_ContactResets):
             state.x[:nq], state.x[nq : nq + nv] = projection.q, projection.v
             self._cache = None
             projected = True
-        if state.mode in (ContactMode.RIGID_SLIP, ContactMode.COMPLIANT_SLIP):
-            u_foot = out.aux[6:9]
-            n = state.frame.normal
-            u_t = u_foot - (u_foot @ n) * n
-            speed = float(np.linalg.norm(u_t))
-            if speed > 10 * SLIP_REGULARIZATION:
-                state.s_ref = u_t / speed
+        self._update_slip_reference(state, out)
         return projected
 
     def max_step(self, state: HybridState) -> float:
