@@ -280,7 +280,9 @@ class _ContactResets:
 
     Required from the subclass: `terrain`, `_foot_kinematics(state) -> (foot,
     u_foot)`, `_delassus(state) -> (W (3, 3), apply_impulse callable(P))`,
-    `_contact_force(state, u) -> f_c (3,)`, `_guard_count_flight`.
+    `_contact_force(state, u) -> f_c (3,)`, `_contact_mobility(state) -> W (3, 3)`
+    (for the compliant sub-step), `_guard_count_flight`, `mass`, `gravity`,
+    `step_scale`, `_max_step_compliant` (a dict).
     """
 
     @staticmethod
@@ -293,6 +295,26 @@ class _ContactResets:
             speed = float(np.linalg.norm(u_t))
             if speed > 10 * SLIP_REGULARIZATION:
                 state.s_ref = u_t / speed
+
+    def max_step(self, state: HybridState) -> float:
+        """Largest sub-step (s) for the current mode: 1 ms in flight, 0.5 ms on rigid ground, less on stiff compliant ground."""
+        if state.mode is ContactMode.FLIGHT:
+            return 1e-3 * self.step_scale
+        if state.mode in (ContactMode.RIGID_STICK, ContactMode.RIGID_SLIP):
+            return 5e-4 * self.step_scale
+        patch = state.patch
+        if patch not in self._max_step_compliant:  # computed once per patch
+            law = self.terrain.patches[patch].law
+            self._max_step_compliant[patch] = self._compliant_step(law, self._contact_mobility(state))
+        return self._max_step_compliant[patch] * self.step_scale
+
+    def _compliant_step(self, law, W: np.ndarray) -> float:
+        """Sub-step resolving the foot's contact oscillation: omega h <= 0.25 at 8 m g of normal force."""
+        force = 8 * self.mass * self.gravity
+        d = (force / law.stiffness) ** (1.0 / law.exponent)
+        k_eff = law.exponent * force / d
+        omega = math.sqrt(k_eff * float(np.max(np.linalg.eigvalsh(0.5 * (W + W.T)))))
+        return min(5e-4, 0.25 / omega)
 
     terrain: TerrainField
 
@@ -762,29 +784,13 @@ class SRBPlant(_ContactResets):
         self._update_slip_reference(state, out)
         return False
 
-    def max_step(self, state: HybridState) -> float:
-        """Largest sub-step (s) for the current mode: 1 ms in flight, 0.5 ms on rigid ground, less on stiff compliant ground."""
-        if state.mode is ContactMode.FLIGHT:
-            return 1e-3 * self.step_scale
-        if state.mode in (ContactMode.RIGID_STICK, ContactMode.RIGID_SLIP):
-            return 5e-4 * self.step_scale
-        patch = state.patch
-        if patch not in self._max_step_compliant:
-            self._max_step_compliant[patch] = self._compliant_step(self.terrain.patches[patch].law)
-        return self._max_step_compliant[patch] * self.step_scale
-
-    def _compliant_step(self, law) -> float:
-        """Sub-step resolving the foot's contact oscillation: omega h <= 0.25 at 8 m g of normal force."""
+    def _contact_mobility(self, state: HybridState) -> np.ndarray:
+        """The foot's contact mobility W (3, 3) at the nominal stance (foot at l0 below the CoM)."""
         q = self.leg.ik([0.0, 0.0, -self.params.robot.l0])
         x = self.pack(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), q, np.zeros(3), np.zeros(3))
         self._kinematics.arg[:] = x
         res = self._kinematics()
-        W = res[6:15].reshape(3, 3)
-        force = 8 * self.mass * self.gravity
-        d = (force / law.stiffness) ** (1.0 / law.exponent)
-        k_eff = law.exponent * force / d
-        omega = math.sqrt(k_eff * float(np.max(np.linalg.eigvalsh(W))))
-        return min(5e-4, 0.25 / omega)
+        return res[6:15].reshape(3, 3)
 
     # ------------------------------------------------------------------ #
     # Kinematics for resets and logging
@@ -1157,20 +1163,10 @@ class MultibodyPlant(_ContactResets):
         self._update_slip_reference(state, out)
         return projected
 
-    def max_step(self, state: HybridState) -> float:
-        if state.mode is ContactMode.FLIGHT:
-            return 1e-3 * self.step_scale
-        if state.mode in (ContactMode.RIGID_STICK, ContactMode.RIGID_SLIP):
-            return 5e-4 * self.step_scale
-        patch = state.patch
-        if patch not in self._max_step_compliant:
-            law = self.terrain.patches[patch].law
-            W, _ = self._delassus(state)
-            force = 8 * self.mass * self.gravity
-            d = (force / law.stiffness) ** (1.0 / law.exponent)
-            omega = math.sqrt(law.exponent * force / d * float(np.max(np.linalg.eigvalsh(0.5 * (W + W.T)))))
-            self._max_step_compliant[patch] = min(5e-4, 0.25 / omega)
-        return self._max_step_compliant[patch] * self.step_scale
+    def _contact_mobility(self, state: HybridState) -> np.ndarray:
+        """The foot's contact mobility W (3, 3) at the current configuration."""
+        W, _ = self._delassus(state)
+        return W
 
     # ------------------------------------------------------------------ #
     # Kinematics for resets and logging
