@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -168,8 +169,28 @@ def test_raibert_offset_in_body_aligned_frame_by_hand(planner, params):
     np.testing.assert_allclose(out.q_des, planner.leg.ik(expected), atol=1e-14)
 
 
-def test_raibert_clip_to_l0_disk_and_reachable_shrink(planner, params):
+def _with_hfa(params, **changes):
+    return dataclasses.replace(params, hfa=dataclasses.replace(params.hfa, **changes))
+
+
+def test_default_touchdown_clip_keeps_the_axial_force_inside_the_friction_polygon(planner, params):
+    """At the clip radius the leg axis (foot -> CoM, flat ground, level trunk) lies in the allocator's friction polygon."""
+    mu_polygon = params.robot.limits.mu * math.cos(math.pi / params.hfa.friction_polygon_sides)
+    radius = params.hfa.touchdown_offset_max
+    assert radius < params.robot.l0
+    out = planner.foot_target([5.0, -3.0], [0.0, 0.0], np.eye(3))
+    np.testing.assert_allclose(np.linalg.norm(out.r_td_xy_clipped), radius, rtol=1e-14)
+    assert out.shrink == 1.0  # reachable: the clip, not the workspace, limits the target
+    p = out.p_foot_des
+    tangential_over_normal = np.linalg.norm(p[:2]) / -p[2]
+    assert tangential_over_normal <= mu_polygon * (1 + 1e-3)
+    assert tangential_over_normal > 0.99 * mu_polygon  # the largest such offset, not a smaller one
+
+
+def test_raibert_clip_to_l0_disk_and_reachable_shrink(params):
+    """The paper's clip (touchdown_offset_max = l0) and the reachable shrink along the same azimuth."""
     l0 = params.robot.l0
+    planner = HFAPlanner(_with_hfa(params, touchdown_offset_max=l0))
     R = Rz(0.3)
     # 8 m/s: k_v v = 1.28 m, far outside the l0 disk.
     out = planner.foot_target([8.0, 0.0], [0.0, 0.0], R)
@@ -204,7 +225,7 @@ def test_raibert_clip_to_l0_disk_and_reachable_shrink(planner, params):
 def test_foot_target_always_reachable_on_l0_sphere(planner, params, vx, vy, dx, dy, roll, pitch, yaw):
     l0 = params.robot.l0
     out = planner.foot_target([vx, vy], [dx, dy], Rz(yaw) @ Ry(pitch) @ Rx(roll))
-    assert np.linalg.norm(out.r_td_xy_clipped) <= l0 * (1 + 1e-15)
+    assert np.linalg.norm(out.r_td_xy_clipped) <= min(l0, params.hfa.touchdown_offset_max) * (1 + 1e-15)
     assert np.linalg.norm(out.p_foot_des) == pytest.approx(l0, rel=1e-13)
     assert planner.leg.reachable(out.p_foot_des)
     np.testing.assert_allclose(planner.leg.fk(out.q_des), out.p_foot_des, atol=1e-9)
@@ -217,7 +238,7 @@ def test_flight_joint_pd_by_hand(planner, params):
     q_des, q, qd = np.array([0.6, 0.5, 0.55]), np.array([0.58, 0.52, 0.55]), np.array([1.0, -2.0, 0.5])
     np.testing.assert_allclose(planner.flight_joint_torques(q_des, q, qd), kp * (q_des - q) - kd * qd, atol=1e-14)
     # A large error saturates each motor at +-tau_max.
-    tau = planner.flight_joint_torques([1.5, -0.5, 0.55], [0.5, 0.5, 0.55], [0, 0, 0])
+    tau = planner.flight_joint_torques([2.5, -1.5, 0.55], [0.5, 0.5, 0.55], [0, 0, 0])
     np.testing.assert_allclose(tau, [tau_max, -tau_max, 0.0], atol=0)
 
 

@@ -147,7 +147,7 @@ def test_run_log_roundtrip_and_atomic_save(params, tmp_path):
 
 
 def test_summary_and_figures(params, tmp_path):
-    result = simulate(params, _hop_scenario(tmp_path, 1.6), HFAController(params), progress=False)
+    result = simulate(params, _hop_scenario(tmp_path, 2.2), HFAController(params), progress=False)
     outputs = save_run(result, params, tmp_path / "out")
     summary = json.loads(outputs.summary.read_text())
     for key in SUMMARY_KEYS:

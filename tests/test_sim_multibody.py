@@ -84,7 +84,7 @@ def test_nearly_massless_leg_tracks_the_srb_plant(params, tmp_path):
     """
     path = _scenario(
         tmp_path,
-        'duration_s = 0.68\nsensing = "ideal"\n[initial]\nvelocity_mps = [0.15, -0.1, 0.0]\n'
+        'duration_s = 0.74\nsensing = "ideal"\n[initial]\nvelocity_mps = [0.15, -0.1, 0.0]\n'
         "rpy_deg = [1.0, -0.5, 10.0]\nomega_radps = [0.05, 0.05, -0.2]\n" + STILL + FLOOR,
     )
     options = {"spin_friction": False}

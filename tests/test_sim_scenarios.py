@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hopopt.analysis.metrics import SUMMARY_KEYS, summarize
+from hopopt.analysis.metrics import SUMMARY_KEYS, hop_touchdowns, summarize
 from hopopt.hfa import HFAController
 from hopopt.sim import load_scenario, simulate
 
@@ -50,3 +50,27 @@ def test_slope_without_propellers(params):
     assert np.all(result.log["thrust"] == 0.0)
     assert result.meta["propellers_enabled"] is False
     assert result.log.events_named("touchdown")
+
+
+def test_full_indoor_run_keeps_hopping(params):
+    """The paper's indoor run (9.4 s, piecewise forward and lateral commands) on the SRB plant with the HFA."""
+    result = simulate(params, "indoor", HFAController(params), progress=False)
+    log, summary = result.log, summarize(result.log, params)
+    assert not summary["fell"], f"fell at {summary['fall_time_s']} s: {summary['fall_reason']}"
+    # Hopping to the end: regular hops, the last touchdown in the final second.
+    touchdowns = hop_touchdowns(log)
+    assert summary["hops"] >= 12 and len(touchdowns) == summary["hops"]
+    assert touchdowns[-1] > log["t"][-1] - 1.0
+    assert np.diff(touchdowns).max() < 1.0
+    # The state machine saw every stance: each plant contact longer than 20 ms
+    # has controller stance ticks (a missed touchdown runs a whole stance on the
+    # flight joint PD, with no force allocation).
+    t, contact, stance = log["t"], log["contact_mode"] != 0, log["phase"] > 0.5
+    change = np.diff(np.concatenate([[0], contact.astype(int), [0]]))
+    for start, stop in zip(np.flatnonzero(change == 1), np.flatnonzero(change == -1)):
+        if t[stop - 1] - t[start] > 0.02:
+            assert stance[start:stop].any(), f"stance at {t[start]:.3f} s missed by the state machine"
+    # The lateral command's two segments are tracked in sign and roughly in size.
+    v_y, v_y_des = log["v_y"], log["cmd_v_y"]
+    first = (t > 4.6) & (t < 5.6)
+    assert v_y[first].max() > 0.8 and v_y_des[first].max() == pytest.approx(1.6, abs=0.05)

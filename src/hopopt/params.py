@@ -168,6 +168,7 @@ class HFAGains:
     tau_rp_max_flight: float
     k_v: float  # s
     k_r: float  # s
+    touchdown_offset_max: float  # m, Raibert offset clip radius is min(l0, this)
     friction_polygon_sides: int
     joint_kp_flight: float  # N m/rad
     joint_kd_flight: float  # N m s/rad
@@ -243,6 +244,7 @@ _SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "tau_rp_max_flight": ("float", "N m", "positive"),
         "k_v": ("float", "s", "nonnegative"),
         "k_r": ("float", "s", "nonnegative"),
+        "touchdown_offset_max": ("float", "m", "positive"),
         "friction_polygon_sides": ("int", "-", "positive"),
         "joint_kp_flight": ("float", "N m/rad", "positive"),
         "joint_kd_flight": ("float", "N m s/rad", "nonnegative"),

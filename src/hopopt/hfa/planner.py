@@ -23,6 +23,16 @@ Choices the paper leaves open, made here (each repeated where it is coded):
   Euclidean norm (direction kept) at `tau_rp_max` of the phase (stance 30 N m,
   flight 25 N m): clipping each axis alone would turn the restoring moment
   away from the error.
+* **Touchdown offset clip (departure from the text).** The paper clips the
+  offset to the disk of radius l0 (reachability only). Here the radius is
+  `min(l0, hfa.touchdown_offset_max)`; the default 0.160 m is (rounded down) the largest
+  offset whose leg axis, at touchdown on flat ground, lies inside the
+  allocator's friction polygon (`l0 mu_p / sqrt(1 + mu_p^2)`,
+  `mu_p = mu cos(pi / N)`), so the moment-free (axial) stance force is
+  feasible for `eq:stance_force_qp`. Beyond it the QP must give up roll/pitch
+  moment for friction, and on the indoor run's stop from 1.3 m/s lateral that
+  lost moment (about 12 N m against about 2 N m of rotor authority) tipped
+  the robot. Set `touchdown_offset_max = l0` for the paper's clip.
 * **Raibert frame.** The body-aligned horizontal frame H is the world frame
   turned by the current yaw; world velocities are rotated into it by
   `Rz(yaw)^T`. The clipped H-frame offset is put into the body-frame target
@@ -35,9 +45,15 @@ Choices the paper leaves open, made here (each repeated where it is coded):
   This is a closed-form, branch-free SX expression, so the onboard code
   shrinks exactly the same way and never meets a `WorkspaceError`.
 * **Flight joint PD.** `tau_m = clip(Kp (q_des - q) - Kd q_dot, +-tau_max)`,
-  gains `params.hfa.joint_kp_flight` and `joint_kd_flight` (60 N m/rad,
-  1.2 N m s/rad by default: about 28 Hz on the 0.002 kg m^2 reflected hip
-  inertia, well damped, and stable at 500 Hz since Kd dt / I = 1.2 < 2).
+  gains `params.hfa.joint_kp_flight` and `joint_kd_flight` (12 N m/rad,
+  0.54 N m s/rad by default: about 12 Hz on the 0.002 kg m^2 reflected hip
+  inertia, damping ratio 1.7, stable at 500 Hz since Kd dt / I = 0.54 < 2).
+  The stiffness is chosen for the state machine: the foot-space vertical
+  stiffness is about 124 kp N/m at l0, so the robot's weight alone deflects
+  the flight leg by more than `delta_td` and every landing crosses the
+  touchdown threshold. At 60 N m/rad, landings at an angle or on a soft
+  floor stayed under 20 mm: the whole stance ran on the flight PD, with no
+  force allocation, and tipped the robot.
 """
 
 from __future__ import annotations
@@ -185,10 +201,12 @@ def attitude_moment_sx(R, omega, roll_pitch_des, K_R, K_omega, tau_rp_max):
     return tau_b_des, tau_des, e_R, R_des, norm > tau_rp_max
 
 
-def raibert_offset_sx(v_xy_world, v_xy_des_world, R, k_v: float, k_r: float, l0: float):
-    """`eq:s2s_raibert` in the body-aligned horizontal frame, and its clip to the disk of radius l0.
+def raibert_offset_sx(v_xy_world, v_xy_des_world, R, k_v: float, k_r: float, radius: float):
+    """`eq:s2s_raibert` in the body-aligned horizontal frame, and its clip to the disk of `radius`.
 
-    v_xy_world, v_xy_des_world (2,) m/s in W. Returns (r_td_xy, r_td_xy_clipped), m.
+    v_xy_world, v_xy_des_world (2,) m/s in W; radius m (the paper's is l0,
+    `HFAPlanner` uses min(l0, touchdown_offset_max)). Returns
+    (r_td_xy, r_td_xy_clipped), m.
     """
     yaw = yaw_of_sx(R)
     c, s = ca.cos(yaw), ca.sin(yaw)
@@ -198,7 +216,7 @@ def raibert_offset_sx(v_xy_world, v_xy_des_world, R, k_v: float, k_r: float, l0:
 
     r_td = k_v * to_horizontal(v_xy_world) - k_r * to_horizontal(v_xy_des_world)
     norm = ca.norm_2(r_td)
-    return r_td, ca.fmin(1, l0 / ca.fmax(norm, _TINY)) * r_td
+    return r_td, ca.fmin(1, radius / ca.fmax(norm, _TINY)) * r_td
 
 
 def lift_to_sphere_sx(r_xy, l0: float):
@@ -256,7 +274,8 @@ class HFAPlanner:
     def _foot_target_sx(self, v_xy, v_xy_des, R):
         robot, gains = self.params.robot, self.params.hfa
         l0, z_hip = robot.l0, robot.leg.hip_height
-        r_td, r_clipped = raibert_offset_sx(v_xy, v_xy_des, R, gains.k_v, gains.k_r, l0)
+        radius = min(l0, gains.touchdown_offset_max)
+        r_td, r_clipped = raibert_offset_sx(v_xy, v_xy_des, R, gains.k_v, gains.k_r, radius)
         p_paper = lift_to_sphere_sx(r_clipped, l0)
 
         def reachable(p):
