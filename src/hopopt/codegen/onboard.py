@@ -23,12 +23,14 @@ The estimate crosses as `HFAInputs` with R row-major (`R[3 i + j] = R_ij`);
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 import os
 import shutil
 import tempfile
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -153,29 +155,80 @@ def inputs_record(t: float, estimate: StateEstimate, command: Command) -> HFAInp
 
 def _fill_inputs(buffer: np.ndarray, t: float, estimate: StateEstimate, command: Command) -> None:
     buffer[0] = t
-    buffer[1:4] = estimate.p
-    buffer[4:7] = estimate.v
-    buffer[7:16] = estimate.R.reshape(9)  # row-major whatever the array's memory order
-    buffer[16:19] = estimate.omega
-    buffer[19:22] = estimate.q
-    buffer[22:25] = estimate.qd
-    buffer[25:27] = command.v_xy_des
+    # p, v, R (row-major whatever the array's memory order), omega, q, qd, v_xy_des: buffer[1:27] in one copy
+    np.concatenate(
+        (estimate.p, estimate.v, estimate.R.reshape(9), estimate.omega, estimate.q, estimate.qd, command.v_xy_des),
+        out=buffer[1:27],
+    )
     buffer[27] = 0.0 if command.h_des is None else float(command.h_des)
+
+
+class _DiagnosticsLayout(NamedTuple):
+    """Where each diagnostic lives in `HFAOutputs`: keys by kind and their indices in int32 / float64 views."""
+
+    int_keys: tuple[str, ...]
+    int_index: np.ndarray
+    float_keys: tuple[str, ...]
+    float_index: np.ndarray
+    vector_keys: tuple[str, ...]
+    vector_index: np.ndarray  # (n, 3)
+    fault_code_index: int
+    template: dict  # DIAGNOSTIC_KEYS -> None, copied for every tick's dict (keeps the key order)
+
+
+def _field_index(name: str, itemsize: int) -> int:
+    """Index of an `HFAOutputs` field in a view of the struct with items of `itemsize` bytes."""
+    offset = getattr(HFAOutputs, name).offset  # AttributeError for a diagnostic the C outputs lack
+    if offset % itemsize:
+        raise OnboardError(f"hfa_outputs_t.{name} is not aligned to {itemsize} bytes")
+    return offset // itemsize
+
+
+@functools.lru_cache(maxsize=1)
+def _diagnostics_layout() -> _DiagnosticsLayout:
+    int_keys = tuple(k for k in DIAGNOSTIC_KEYS if k in _OUTPUT_INTS)
+    vector_keys = tuple(k for k in DIAGNOSTIC_KEYS if k in _OUTPUT_VECTORS)
+    float_keys = tuple(k for k in DIAGNOSTIC_KEYS if k not in _OUTPUT_INTS + _OUTPUT_VECTORS + ("fault_reason",))
+    return _DiagnosticsLayout(
+        int_keys=int_keys,
+        int_index=np.array([_field_index(k, 4) for k in int_keys], dtype=np.intp),
+        float_keys=float_keys,
+        float_index=np.array([_field_index(k, 8) for k in float_keys], dtype=np.intp),
+        vector_keys=vector_keys,
+        vector_index=np.array([[_field_index(k, 8) + i for i in range(3)] for k in vector_keys], dtype=np.intp).reshape(-1, 3),
+        fault_code_index=_field_index("fault_code", 4),
+        template=dict.fromkeys(DIAGNOSTIC_KEYS),
+    )
+
+
+class _DiagnosticsReader:
+    """Reads the diagnostics dict out of one `HFAOutputs` (float64 / int32 views of its memory).
+
+    Every call builds a fresh dict with the keys of `DIAGNOSTIC_KEYS` in
+    order and the Python controller's types (ints, floats, (3,) float arrays
+    and the `fault_reason` string), from three gathers on the views instead of
+    one ctypes attribute read per key.
+    """
+
+    def __init__(self, out: HFAOutputs):
+        self._layout = _diagnostics_layout()
+        self._f64 = np.frombuffer(out, dtype=np.float64)
+        self._i32 = np.frombuffer(out, dtype=np.int32)
+
+    def __call__(self) -> dict:
+        layout = self._layout
+        d = layout.template.copy()
+        d.update(zip(layout.int_keys, self._i32[layout.int_index].tolist()))
+        d.update(zip(layout.float_keys, self._f64[layout.float_index].tolist()))
+        d.update(zip(layout.vector_keys, self._f64[layout.vector_index]))  # the rows of one fresh (n, 3) copy
+        if "fault_reason" in d:
+            d["fault_reason"] = FAULT_REASONS.get(int(self._i32[layout.fault_code_index]), "unknown")
+        return d
 
 
 def outputs_diagnostics(out: HFAOutputs) -> dict:
     """The Python controller's diagnostics dict (same keys, types and units) from C outputs."""
-    d: dict = {}
-    for key in DIAGNOSTIC_KEYS:
-        if key == "fault_reason":
-            d[key] = FAULT_REASONS.get(out.fault_code, "unknown")
-        elif key in _OUTPUT_VECTORS:
-            d[key] = np.array(getattr(out, key)[:], dtype=float)
-        elif key in _OUTPUT_INTS:
-            d[key] = int(getattr(out, key))
-        else:
-            d[key] = float(getattr(out, key))
-    return d
+    return _DiagnosticsReader(out)()
 
 
 def write_inputs_file(path, records) -> int:
@@ -412,6 +465,10 @@ class OnboardHFAController:
         )
         self._inputs = HFAInputs()
         self._buffer = np.frombuffer(self._inputs, dtype=np.float64)
+        self._diagnostics = _DiagnosticsReader(self.onboard.outputs)
+        self._outputs_f64 = np.frombuffer(self.onboard.outputs, dtype=np.float64)
+        if (_field_index("tau_m", 8), _field_index("thrusts", 8)) != (0, 3):
+            raise OnboardError("hfa_outputs_t must start with tau_m and thrusts")
         self._warned = False
         self._t_last: float | None = None
 
@@ -439,7 +496,7 @@ class OnboardHFAController:
             raise OnboardError(f"hfa_step failed: {_ERRORS.get(rc, rc)}")
         if rc == HFA_OK or out.fault_code == 5:  # the phase machine advanced (the error message quotes it)
             self._t_last = float(t)
-        diagnostics = outputs_diagnostics(out)
+        diagnostics = self._diagnostics()
         if rc == HFA_FAULT and not self._warned:
             warnings.warn(
                 f"OnboardHFAController: {diagnostics['fault_reason']} at t={t!r}; sending the safe actuation "
@@ -448,4 +505,5 @@ class OnboardHFAController:
                 stacklevel=2,
             )
             self._warned = True
-        return Actuation(tau_m=np.array(out.tau_m[:], dtype=float), thrusts=np.array(out.thrusts[:], dtype=float), diagnostics=diagnostics)
+        actuation = self._outputs_f64[0:6].copy()  # tau_m, thrusts: the first six doubles of hfa_outputs_t
+        return Actuation(tau_m=actuation[0:3], thrusts=actuation[3:6], diagnostics=diagnostics)

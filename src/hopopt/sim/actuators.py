@@ -79,11 +79,13 @@ class Actuators:
                 thrust_out = [x * (self.T_max / total) for x in thrust_out]
         else:
             thrust_out = [0.0, 0.0, 0.0]
+        # Equal lists clip nothing: the 1e-12 comparison only runs when a limit changed a thrust.
+        thrust_clipped = thrust_out != thrust_list and any(abs(a - b) > 1e-12 for a, b in zip(thrust_out, thrust_list))
         return AppliedCommand(
             tau_m=np.array(tau_out),
             thrust_cmd=np.array(thrust_out),
             torque_saturated=tau_out != tau_list,
-            thrust_clipped=any(abs(a - b) > 1e-12 for a, b in zip(thrust_out, thrust_list)),
+            thrust_clipped=thrust_clipped,
         )
 
 

@@ -342,6 +342,11 @@ class ImpactResult:
     painleve: bool = False
 
 
+def _same_sign(x: float, y: float) -> bool:
+    """np.sign(x) == np.sign(y) for two Python floats (False when either is NaN), without numpy's per-call cost."""
+    return x == x and y == y and (x > 0) == (y > 0) and (x < 0) == (y < 0)
+
+
 def plastic_impact(W: np.ndarray, u_minus: np.ndarray, normal: np.ndarray, mu: float) -> ImpactResult:
     """Plastic impact of a point foot with Coulomb friction.
 
@@ -369,31 +374,34 @@ def plastic_impact(W: np.ndarray, u_minus: np.ndarray, normal: np.ndarray, mu: f
     t1, t2 = frame.tangents
     u_n = float(u_minus @ n)
 
-    def sliding(theta):
-        s = np.cos(theta)[..., None] * t1 + np.sin(theta)[..., None] * t2
+    def sliding(theta, cross_only=False):
+        cos, sin = np.cos(theta), np.sin(theta)
+        s = cos[..., None] * t1 + sin[..., None] * t2
         direction = n - mu * s
         WD = direction @ W.T
         denominator = WD @ n
         with np.errstate(divide="ignore", invalid="ignore"):
             impulse_n = -u_n / denominator
         u_plus = u_minus + impulse_n[..., None] * WD
-        ut = np.stack([u_plus @ t1, u_plus @ t2], axis=-1)
-        cross = ut[..., 0] * np.sin(theta) - ut[..., 1] * np.cos(theta)
-        along = ut[..., 0] * np.cos(theta) + ut[..., 1] * np.sin(theta)
+        ut_1, ut_2 = u_plus @ t1, u_plus @ t2  # tangential post-impact velocity
+        cross = ut_1 * sin - ut_2 * cos
+        if cross_only:  # the bisection needs only the sign of the cross term
+            return cross
+        along = ut_1 * cos + ut_2 * sin
         ok = (denominator > 1e-12) & (impulse_n >= 0) & (along > 0)
         return cross, ok, impulse_n, s, u_plus
 
     grid = np.linspace(0.0, 2 * np.pi, 361)
     cross, ok, _, _, _ = sliding(grid)
+    sign = np.sign(cross)
+    brackets = np.flatnonzero(ok[:-1] & ok[1:] & (sign[:-1] != sign[1:]))  # valid at both ends, a sign change
     best = None
-    for k in range(len(grid) - 1):
-        if not (ok[k] and ok[k + 1]) or np.sign(cross[k]) == np.sign(cross[k + 1]):
-            continue
-        a, b, fa = grid[k], grid[k + 1], cross[k]
+    for k in brackets.tolist():
+        a, b, fa = grid[k], grid[k + 1], float(cross[k])
         for _ in range(60):
             m = 0.5 * (a + b)
-            fm = float(sliding(np.array(m))[0])
-            if np.sign(fm) == np.sign(fa):
+            fm = float(sliding(np.array(m), cross_only=True))
+            if _same_sign(fm, fa):
                 a, fa = m, fm
             else:
                 b = m

@@ -37,6 +37,7 @@ mode, controller phase, event count; events are logged with their times.
 from __future__ import annotations
 
 import math
+import operator
 import sys
 import time
 from collections import Counter, deque
@@ -83,7 +84,7 @@ class HybridIntegrator:
         self._events: tuple[Event, ...] = ()
         self._armed: list[bool] = []
         self._key = None
-        self._g = np.zeros(0)
+        self._g: list[float] = []  # guards of the current state (floats: cheaper to compare than numpy scalars)
         self._suppressed: set[str] = set()
         self._cascade = 0
         self._cascade_t = -math.inf
@@ -142,7 +143,7 @@ class HybridIntegrator:
                 g, aux = self._g, self._aux
             else:
                 out = self.plant.step(state, u, 0.0)
-                g, aux = out.guards.copy(), out.aux.copy()
+                g, aux = out.guards.tolist(), out.aux.copy()
             runaway = self._cascade > 4 * self.settings.max_cascade
             at_target = self._zeno_target is not None and self.plant.mode_rank(state.mode) <= self._zeno_target
             if at_target or runaway:
@@ -222,21 +223,22 @@ class HybridIntegrator:
                 h = t1 - t
             out = plant.step(state, u, h)
             self.n_steps += 1
-            g = out.guards
+            g = out.guards.tolist()
+            events, armed, suppressed = self._events, self._armed, self._suppressed
             crossed = None
-            for i, ev in enumerate(self._events):
-                if ev.name in self._suppressed:
+            for i, ev in enumerate(events):
+                if ev.name in suppressed:
                     continue
-                threshold = 0.0 if self._armed[i] else -ev.tol
+                threshold = 0.0 if armed[i] else -ev.tol
                 if g[ev.index] < threshold:
                     if crossed is None:
                         crossed = []
                     crossed.append((ev, threshold))
             if crossed is None:
-                for i, ev in enumerate(self._events):
-                    if not self._armed[i] and g[ev.index] > ev.arm_tol:
-                        self._armed[i] = True
-                self._g, self._aux = g.copy(), out.aux.copy()
+                for i, ev in enumerate(events):
+                    if not armed[i] and g[ev.index] > ev.arm_tol:
+                        armed[i] = True
+                self._g, self._aux = g, out.aux.copy()
                 # accept() returns True when it moved the state off the step's end point (a projection).
                 self._valid = not plant.accept(state, out)
                 t += h
@@ -404,7 +406,8 @@ def simulate(
     fell, fall_time, fall_reason = False, None, None
     tick_times = np.arange(n_ticks) * period
     v_des_table = np.column_stack([np.interp(tick_times, schedule.t, schedule.v_x), np.interp(tick_times, schedule.t, schedule.v_y)])
-    command_cache: tuple | None = None
+    v_des_rows = v_des_table.tolist()  # floats: cheap to compare
+    command: Command | None = None
     diagnostics_log: list[dict] = []  # converted to signals after the loop (cheaper than per-tick writes)
     has_wind = scenario.wind is not None
     bar = None
@@ -417,10 +420,8 @@ def simulate(
     for k in range(n_ticks):
         t = k * period
         estimate = estimator.measure(t, sv.p, sv.v, sv.R, sv.omega, sv.q, sv.qd)
-        v_des = v_des_table[k]
-        if command_cache is None or command_cache[0][0] != v_des[0] or command_cache[0][1] != v_des[1]:
-            command_cache = (v_des, Command(v_xy_des=v_des, h_des=schedule.h_des))
-        command = command_cache[1]
+        if command is None or v_des_rows[k] != v_des_rows[k - 1]:
+            command = Command(v_xy_des=v_des_table[k], h_des=schedule.h_des)
         tic = time.perf_counter()
         actuation = controller.step(t, estimate, command)
         controller_us = (time.perf_counter() - tic) * 1e6
@@ -430,13 +431,10 @@ def simulate(
             F_wind = disturbances.wind_force(sv.v)
             disturbances.advance_wind(period)
 
-        # Log the tick (the state sampled at t, before the new actuation acts).
-        ch_t[k] = t
+        # Log the tick (the state sampled at t, before the new actuation acts; t and the command after the loop).
         ch_x[k] = the_plant.log_vector(state)
-        ch_est[k] = np.concatenate((estimate.p, estimate.v, estimate.R.ravel(), estimate.omega, estimate.q, estimate.qd))
-        ch_cmd[k, 0:2] = v_des
-        ch_cmd[k, 2] = np.nan if command.h_des is None else command.h_des
-        ch_act[k] = np.concatenate((actuation.tau_m, actuation.thrusts, applied.tau_m, applied.thrust_cmd))
+        np.concatenate((estimate.p, estimate.v, estimate.R.ravel(), estimate.omega, estimate.q, estimate.qd), out=ch_est[k])
+        np.concatenate((actuation.tau_m, actuation.thrusts, applied.tau_m, applied.thrust_cmd), out=ch_act[k])
         ch_mode[k] = int(state.mode)
         ch_est_contact[k] = estimator.stance
         ch_patch[k] = state.patch
@@ -481,8 +479,6 @@ def simulate(
         if has_wind:
             misc[3:6] = F_wind
             misc[6:8] = disturbances.wind_velocity[:2]
-        else:
-            misc[3:8] = 0.0
         builder.count = k + 1
         sv = the_plant.state_vector(state)  # the next tick's sample
         if reason is None:
@@ -496,10 +492,14 @@ def simulate(
     if bar is not None:
         bar.close()
 
-    builder.count = len(diagnostics_log)
-    logger = _DiagnosticsLogger(builder, codes, skipped_diagnostics)
-    for k, diagnostics in enumerate(diagnostics_log):
-        logger.log(k, diagnostics)
+    builder.count = n_logged = len(diagnostics_log)
+    # The per-tick values known before the run: the tick times, the command, no wind.
+    ch_t[:n_logged] = tick_times[:n_logged]
+    ch_cmd[:n_logged, 0:2] = v_des_table[:n_logged]
+    ch_cmd[:n_logged, 2] = np.nan if schedule.h_des is None else schedule.h_des
+    if not has_wind:
+        ch_misc[:n_logged, 3:8] = 0.0
+    _DiagnosticsLogger(builder, codes, skipped_diagnostics).log_all(diagnostics_log)
     arrays = builder.finish()
     signals = _signals(the_plant, arrays, params)
     loop_wall = time.perf_counter() - loop_start  # the loop and the log's assembly
@@ -573,19 +573,71 @@ class _DiagnosticsLogger:
         self.keys = set(diagnostics.keys())
 
     def log(self, k: int, diagnostics: dict) -> None:
+        """Write the diagnostics of tick k."""
         if self.keys is None or diagnostics.keys() != self.keys:
             self._setup(diagnostics)
         for key, channel, coded in self.writers:
-            value = diagnostics.get(key)
-            if value is None:
-                continue
-            try:
-                if coded:
-                    channel[k] = self.codes.code(key, str(value.value if isinstance(value, Enum) else value))
-                else:
-                    channel[k] = value
-            except (TypeError, ValueError):
-                self.skipped.add(key)
+            self._write(k, key, channel, coded, diagnostics.get(key))
+
+    def log_all(self, diagnostics_log: list[dict]) -> None:
+        """Write the diagnostics of ticks 0, 1, ... (the result of `log` tick by tick, a column at a time).
+
+        Runs of ticks with the same keys share their writers. A numeric
+        column is converted by one `np.asarray` when that gives the channel's
+        shape (a missing value, None, becomes NaN there, the channel's fill:
+        the same as skipping it); otherwise (an array of another shape, a
+        value that does not convert) it is written tick by tick. String codes
+        are assigned tick by tick, in the order `log` would assign them.
+        """
+        start = 0
+        while start < len(diagnostics_log):
+            first = diagnostics_log[start]
+            if self.keys is None or first.keys() != self.keys:
+                self._setup(first)
+            stop = start + 1
+            while stop < len(diagnostics_log) and diagnostics_log[stop].keys() == self.keys:
+                stop += 1
+            run = diagnostics_log[start:stop]
+            # Writers of keys this run lacks have nothing to write (a missing value is skipped).
+            writers = [w for w in self.writers if w[0] in self.keys]
+            if writers:
+                # One pass over the dicts (a tuple of values per tick), then one column per key.
+                getter = operator.itemgetter(*(key for key, _, _ in writers))
+                rows = [getter(d) for d in run]
+                columns = list(zip(*rows)) if len(writers) > 1 else [rows]
+                coded = []
+                for (key, channel, is_coded), column in zip(writers, columns):
+                    if is_coded:
+                        coded.append((key, channel, column))
+                    else:
+                        self._write_column(start, key, channel, column)
+                for i in range(len(run)):
+                    for key, channel, column in coded:
+                        self._write(start + i, key, channel, True, column[i])
+            start = stop
+
+    def _write_column(self, start: int, key: str, channel: np.ndarray, values) -> None:
+        rows = channel[start : start + len(values)]
+        try:
+            column = np.asarray(values, dtype=float)
+        except (TypeError, ValueError):
+            column = None
+        if column is not None and column.shape == rows.shape:
+            rows[...] = column
+            return
+        for k, value in enumerate(values, start):
+            self._write(k, key, channel, False, value)
+
+    def _write(self, k: int, key: str, channel: np.ndarray, coded: bool, value) -> None:
+        if value is None:
+            return
+        try:
+            if coded:
+                channel[k] = self.codes.code(key, str(value.value if isinstance(value, Enum) else value))
+            else:
+                channel[k] = value
+        except (TypeError, ValueError):
+            self.skipped.add(key)
 
 
 class _FallDetector:
@@ -604,19 +656,19 @@ class _FallDetector:
         """sample: the plant's `state_vector` (p (3,) W, R (3, 3))."""
         R = sample.R
         x = sample.p
-        roll = math.atan2(R[2, 1], R[2, 2])
-        pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+        r20, r21, r22 = R[2].tolist()
+        px, py, pz = x.tolist()
+        roll = math.atan2(r21, r22)
+        pitch = math.asin(max(-1.0, min(1.0, -r20)))
         if abs(roll) > FALL_ANGLE or abs(pitch) > FALL_ANGLE:
             return f"attitude: roll {math.degrees(roll):.1f} deg, pitch {math.degrees(pitch):.1f} deg"
-        px, py = float(x[0]), float(x[1])
         # Cheap screen first (the ground under the CoM, refreshed every 5 cm of travel):
         # only look up the ground under each point when the trunk is low.
         if abs(px - self._ground_xy[0]) + abs(py - self._ground_xy[1]) > 0.05:
             self._ground_xy = (px, py)
             self._ground = self.terrain.height(px, py)
         # Lowest trunk point: the body points' heights are R[2] . r (no more than the hub radius below).
-        r20, r21, r22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
-        lowest = float(x[2]) + min(r20 * b[0] + r21 * b[1] + r22 * b[2] for b in self._points)
+        lowest = pz + min(r20 * b[0] + r21 * b[1] + r22 * b[2] for b in self._points)
         if lowest - self._ground > 0.3:
             return None
         points = x[0:3] + self.body_points @ R.T

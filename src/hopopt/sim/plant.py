@@ -128,6 +128,8 @@ SLIP_REGULARIZATION = 1e-6  # m/s; slip direction (u_t + eps s_ref) / |.| is def
 # regularized as tanh(spin / 0.05 rad/s): spin friction is not an event.
 SPIN_FRICTION_RADIUS = 0.005  # m
 SPIN_REGULARIZATION = 0.05  # rad/s
+_SLIP_MODES = frozenset({ContactMode.RIGID_SLIP, ContactMode.COMPLIANT_SLIP})
+_RIGID_MODES = frozenset({ContactMode.RIGID_STICK, ContactMode.RIGID_SLIP})
 
 
 class PlantError(RuntimeError):
@@ -288,7 +290,7 @@ class _ContactResets:
     @staticmethod
     def _update_slip_reference(state: HybridState, out: StepOutput) -> None:
         """In slip, keep the sliding direction of the foot (tangent part of its velocity, aux[6:9])."""
-        if state.mode in (ContactMode.RIGID_SLIP, ContactMode.COMPLIANT_SLIP):
+        if state.mode in _SLIP_MODES:
             u_foot = out.aux[6:9]
             n = state.frame.normal
             u_t = u_foot - (u_foot @ n) * n
@@ -300,7 +302,7 @@ class _ContactResets:
         """Largest sub-step (s) for the current mode: 1 ms in flight, 0.5 ms on rigid ground, less on stiff compliant ground."""
         if state.mode is ContactMode.FLIGHT:
             return 1e-3 * self.step_scale
-        if state.mode in (ContactMode.RIGID_STICK, ContactMode.RIGID_SLIP):
+        if state.mode in _RIGID_MODES:
             return 5e-4 * self.step_scale
         patch = state.patch
         if patch not in self._max_step_compliant:  # computed once per patch
@@ -516,6 +518,17 @@ class SRBPlant(_ContactResets):
         self._calls = {mode: BufferedCall(self.functions["compiled"][mode]) for mode in ContactMode}
         self._kinematics = BufferedCall(self.functions["compiled"]["kinematics"])
         self._filled = {mode: [None, None, -1] for mode in ContactMode}  # last (u, frame, patch) copied
+        # Per mode: the workspace, the views of its result that `step` returns (x, guards, aux), the
+        # last inputs copied, whether the slip direction is an input, whether the patch margins are guards.
+        patch_boundaries = len(terrain.patches) > 1
+        self._workspaces = {
+            mode: (
+                call, call.arg, call.res[:NX], call.res[NX : NX + 2], call.res[NX + 2 :], self._filled[mode],
+                mode in _SLIP_MODES, mode is ContactMode.FLIGHT and patch_boundaries,
+            )
+            for mode, call in self._calls.items()
+        }  # fmt: skip
+        self._sample_x, self._sample = None, None  # the last `state_vector` and the array it views
         self._max_step_compliant = {}
         self._build_events()
         self.zero_input = np.zeros(NU)
@@ -710,9 +723,18 @@ class SRBPlant(_ContactResets):
     @staticmethod
     def pack_input(tau_m, thrust_cmd, F_ext=None, tau_ext=None, F_point=None, r_point=None) -> np.ndarray:
         """u (18,): hip torques, thrust commands, F_ext / tau_ext (W, about the CoM), a force F_point (W) at r_point (B)."""
-        z = np.zeros(3)
-        parts = [tau_m, thrust_cmd] + [z if a is None else a for a in (F_ext, tau_ext, F_point, r_point)]
-        return np.concatenate(parts).astype(float)
+        u = np.zeros(NU)
+        u[0:3] = tau_m
+        u[3:6] = thrust_cmd
+        if F_ext is not None:
+            u[6:9] = F_ext
+        if tau_ext is not None:
+            u[9:12] = tau_ext
+        if F_point is not None:
+            u[12:15] = F_point
+        if r_point is not None:
+            u[15:18] = r_point
+        return u
 
     def reset(self, initial: InitialCondition) -> HybridState:
         """Hybrid state at t = 0 from an initial condition; the foot must be above the ground."""
@@ -753,26 +775,20 @@ class SRBPlant(_ContactResets):
         plant keeps track of the last array it copied).
         """
         mode = state.mode
-        call = self._calls[mode]
-        arg = call.arg
+        call, arg, x, guards, aux, filled, slip, patch_guards = self._workspaces[mode]
         arg[:NX] = state.x
-        filled = self._filled[mode]
         if filled[0] is not u:
             arg[NX : NX + NU] = u
             filled[0] = u
         if filled[1] is not state.frame or filled[2] != state.patch:
             self._fill_contact(state, arg[NX + NU : NX + NU + NC])
             filled[1], filled[2] = state.frame, state.patch
-        if mode is ContactMode.RIGID_SLIP or mode is ContactMode.COMPLIANT_SLIP:
+        if slip:
             arg[NX + NU + 12 : NX + NU + 15] = state.s_ref
         arg[-1] = h
-        res = call()
-        x = res[:NX]
-        aux = res[NX + 2 :]
-        if mode is ContactMode.FLIGHT and len(self.terrain.patches) > 1:
-            guards = np.concatenate([res[NX : NX + 1], self._patch_guards(aux[3:6], state.patch)])
-        else:
-            guards = res[NX : NX + 2]
+        call()  # fills x, guards and aux (views of the workspace)
+        if patch_guards:
+            guards = np.concatenate([guards[0:1], self._patch_guards(aux[3:6], state.patch)])
         return StepOutput(x=x, guards=guards, aux=aux)
 
     def accept(self, state: HybridState, out: StepOutput) -> bool:
@@ -863,9 +879,16 @@ class SRBPlant(_ContactResets):
     log_size = NX
 
     def state_vector(self, state: HybridState) -> "KinematicSample":
-        """Views of the sampled rigid-body and joint state (what the sensors see)."""
+        """Views of the sampled rigid-body and joint state (what the sensors see).
+
+        The views follow `state.x` as it advances (it is updated in place), so
+        the sample of the last state is reused while its array is the same.
+        """
         x = state.x
-        return KinematicSample(x[0:3], x[3:6], x[6:15].reshape(3, 3), x[15:18], x[18:21], x[21:24])
+        if self._sample_x is not x:
+            self._sample_x = x
+            self._sample = KinematicSample(x[0:3], x[3:6], x[6:15].reshape(3, 3), x[15:18], x[18:21], x[21:24])
+        return self._sample
 
     def log_vector(self, state: HybridState) -> np.ndarray:
         return state.x

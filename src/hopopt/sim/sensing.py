@@ -167,6 +167,8 @@ class Estimator:
         self.l0 = params.robot.l0
         self.delta_td = params.hfa.delta_td
         self.g = np.array(params.robot.gravity_vector)
+        # The flight prediction runs on floats (3 components; numpy's per-call cost dominates at n = 3).
+        self._g, self._half_g = self.g.tolist(), (0.5 * self.g).tolist()
         if sensing.kinematic_estimator:
             key = repr((params.robot.leg, sensing))
             if key not in _MEASUREMENT_FUNCTIONS:
@@ -174,8 +176,8 @@ class Estimator:
             self._measurement = BufferedCall(_MEASUREMENT_FUNCTIONS[key])
         self.stance = False
         self._anchor_t = 0.0
-        self._anchor_p = np.zeros(3)
-        self._anchor_v = np.zeros(3)
+        self._anchor_p = [0.0, 0.0, 0.0]  # floats, see `measure`
+        self._anchor_v = [0.0, 0.0, 0.0]
         self._p = np.zeros(3)
         self._t_last = 0.0
         s = sensing
@@ -184,13 +186,19 @@ class Estimator:
         if s.kinematic_estimator:
             self._attitude_bias = s.attitude_bias * rng.standard_normal(3) * np.array([1.0, 1.0, 3.0])
             self._gyro_bias = s.gyro_bias * rng.standard_normal(3)
+            # The measurement input: the sampled state and the noise draws change every tick, the
+            # biases are constant for the run (written once).
+            arg = self._measurement.arg
+            self._arg_state, self._arg_noise = arg[0:18], arg[18:30]
+            arg[30:33] = self._attitude_bias
+            arg[33:36] = self._gyro_bias
 
     def reset(self, t: float, p: np.ndarray, v: np.ndarray, leg_length: float) -> None:
         """Start from a known pose (the robot is placed): p, v (3,) in W at time t."""
         self.stance = leg_length <= self.l0 - self.delta_td
         self._anchor_t, self._t_last = t, t
-        self._anchor_p = np.array(p, dtype=float)
-        self._anchor_v = np.array(v, dtype=float)
+        self._anchor_p = np.array(p, dtype=float).tolist()
+        self._anchor_v = np.array(v, dtype=float).tolist()
         self._p = np.array(p, dtype=float)
 
     def measure(self, t: float, p, v, R, omega, q, qd) -> StateEstimate:
@@ -198,16 +206,9 @@ class Estimator:
         s = self.sensing
         if not s.kinematic_estimator:
             return StateEstimate(p=p.copy(), v=v.copy(), R=R.copy(), omega=omega.copy(), q=q.copy(), qd=qd.copy())
-        call = self._measurement
-        arg = call.arg
-        arg[0:3] = q
-        arg[3:6] = qd
-        arg[6:15] = R.ravel()
-        arg[15:18] = omega
-        arg[18:30] = self.rng.standard_normal(12)  # one draw per tick: encoders, joint rates, attitude, gyro
-        arg[30:33] = self._attitude_bias
-        arg[33:36] = self._gyro_bias
-        res = call().copy()
+        np.concatenate((q, qd, R.ravel(), omega), out=self._arg_state)
+        self.rng.standard_normal(out=self._arg_noise)  # one draw per tick: encoders, joint rates, attitude, gyro
+        res = self._measurement().copy()
         q_meas, qd_meas, R_meas, omega_meas = res[0:3], res[3:6], res[6:15].reshape(3, 3), res[15:18]
         leg_length = float(res[18])
         if self.stance and leg_length >= self.l0:
@@ -220,10 +221,12 @@ class Estimator:
             v_est = res[19:22]
             p_est = self._p + dt * v_est
             p_est[2] = res[22]
-            self._anchor_t, self._anchor_p, self._anchor_v = t, p_est.copy(), v_est.copy()
+            self._anchor_t, self._anchor_p, self._anchor_v = t, p_est.tolist(), v_est.tolist()
         else:
+            # v_lo + g tau and p_lo + v_lo tau + (g / 2) tau tau, component by component (the
+            # same floating-point operations in the same order as on arrays).
             tau = t - self._anchor_t
-            v_est = self._anchor_v + self.g * tau
-            p_est = self._anchor_p + self._anchor_v * tau + 0.5 * self.g * tau * tau
+            v_est = np.array([v + g * tau for v, g in zip(self._anchor_v, self._g)])
+            p_est = np.array([p + v * tau + hg * tau * tau for p, v, hg in zip(self._anchor_p, self._anchor_v, self._half_g)])
         self._p = p_est
         return StateEstimate(p=p_est, v=v_est, R=R_meas, omega=omega_meas, q=q_meas, qd=qd_meas)
