@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
@@ -13,7 +15,7 @@ from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.sim import ContactLaw, ContactMode, ControllerOff, Terrain, simulate
 from hopopt.sim.actuators import Actuators, thrust_lag_exact
 from hopopt.sim.contact import ContactFrame
-from hopopt.sim.plant import SPIN_FRICTION_RADIUS, SPIN_REGULARIZATION, InitialCondition, SRBPlant
+from hopopt.sim.plant import SPIN_REGULARIZATION, InitialCondition, SRBPlant
 
 
 def _flat(law):
@@ -86,6 +88,7 @@ class _Reference:
         self.rotors = np.array(r.rotors.positions)
         self.spins = np.array(r.rotors.spin_directions)
         self.kappa = r.rotors.drag_torque_ratio
+        self.rho_spin = r.leg.foot_spin_radius
         self.tau_t = r.rotors.time_constant
         self.u, self.mode, self.frame, self.law = u, mode, frame, law
         self.k_spring, self.q_rest = joint_spring
@@ -114,7 +117,7 @@ class _Reference:
         G = Jc.T.copy()
         if self.mode is not ContactMode.FLIGHT:
             n = self.frame.normal
-            spin = SPIN_FRICTION_RADIUS * self.law.mu * math.tanh(n @ (R @ w) / SPIN_REGULARIZATION)
+            spin = self.rho_spin * self.law.mu * math.tanh(n @ (R @ w) / SPIN_REGULARIZATION)
             G[3:6] += R.T @ (-spin * np.outer(n, n))  # torsional friction, linear in f through f_n
         Minv = np.linalg.inv(M)
         a0 = Jc @ Minv @ h0 + c
@@ -198,6 +201,32 @@ def test_rigid_stick_matches_reference(params):
     assert f_fast == pytest.approx(f_ref, rel=1e-9, abs=1e-8)
     x_fast = _run_plant(plant, state, u, 0.03, 5e-4)
     assert np.max(np.abs(x_fast - x_ref)) < 1e-7
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.005, 0.012])
+def test_foot_spin_friction_decelerates_yaw_by_mu_rho_f_n(params, rho):
+    """A level trunk spinning on a stuck foot right below the CoM: I_zz d(omega_z)/dt = -mu rho_s f_n.
+
+    The foot is on the CoM's vertical, so the contact force has no moment
+    about it; rotors are off; omega = (0, 0, 2) rad/s is far into the
+    saturated part of the regularized Coulomb law (tanh(40) = 1 - 4e-35).
+    """
+    leg = dataclasses.replace(params.robot.leg, foot_spin_radius=rho)
+    p = dataclasses.replace(params, robot=dataclasses.replace(params.robot, leg=leg))
+    law = ContactLaw("rigid", mu=0.8)
+    plant = SRBPlant(p, _flat(law))
+    state = plant.reset(_initial(p, plant.leg, z=0.7, omega=(0.0, 0.0, 2.0)))
+    foot = plant.true_state(state).foot  # in flight, before the mode changes
+    state.mode = ContactMode.RIGID_STICK
+    state.frame = ContactFrame.at(foot, np.array([0.0, 0.0, 1.0]), 0)
+    u = plant.pack_input(np.array([6.0, 6.0, 6.0]), np.zeros(3))
+    f_n = float(plant.step(state, u, 0.0).aux[2])
+    assert f_n > 50.0
+    h = 1e-6
+    omega_z0 = float(state.x[17])
+    omega_z1 = float(_run_plant(plant, state, u, h, h)[17])
+    expected = -law.mu * rho * f_n / p.robot.inertia[2, 2]
+    assert (omega_z1 - omega_z0) / h == pytest.approx(expected, rel=1e-4, abs=1e-6)
 
 
 @pytest.mark.parametrize("step_scale, tolerance", [(1.0, 1e-5), (0.25, 1e-7)])

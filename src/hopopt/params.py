@@ -89,6 +89,7 @@ class LegGeometry:
     lower_link_mass: float  # kg, each
     foot_mass: float  # kg, what is left of the leg mass after the six links
     motor_armature: float  # kg m^2, reflected rotor inertia at each hip
+    foot_spin_radius: float  # m, rho_s: the foot pad resists spin about the normal with up to mu rho_s f_n
 
 
 @dataclass(frozen=True)
@@ -213,6 +214,7 @@ _SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "upper_link_mass": ("float", "kg", "positive"),
         "lower_link_mass": ("float", "kg", "positive"),
         "motor_armature": ("float", "kg m^2", "positive"),
+        "foot_spin_radius": ("float", "m", "nonnegative"),
     },
     "rotors": {
         "arm_radius": ("float", "m", "positive"),
@@ -409,6 +411,7 @@ def _build(q: dict[str, Quantity], source_path: str) -> Params:
         lower_link_mass=v["leg.lower_link_mass"],
         foot_mass=v["robot.leg_mass"] - 3.0 * (v["leg.upper_link_mass"] + v["leg.lower_link_mass"]),
         motor_armature=v["leg.motor_armature"],
+        foot_spin_radius=v["leg.foot_spin_radius"],
     )
     rotors = RotorGeometry(
         arm_radius=v["rotors.arm_radius"],

@@ -43,7 +43,7 @@ trunk and joint accelerations, so no map is re-derived by hand). Modes
 stabilization of foot = anchor); rigid slip (normal constraint, friction
 -mu f_n s_hat); compliant stick (Hunt-Crossley normal force plus a
 tangential constraint); compliant slip. In every contact mode the foot's
-pad adds a torsional friction moment about the normal (`SPIN_FRICTION_RADIUS`).
+pad adds a torsional friction moment about the normal (`robot.leg.foot_spin_radius`).
 With no external forces, zero torques, no spin and an undamped compliant
 floor the model conserves its energy (`mechanical_energy`) exactly, up to the
 integrator's error (tested: 1e-7 relative over 5 s with step_scale 0.1).
@@ -120,13 +120,11 @@ NAUX = 10  # f_c 3, foot 3, foot velocity 3, height / penetration 1
 BAUMGARTE_RATE = 100.0  # rad/s; critically damped drift correction of the held-foot constraints
 SLIP_REGULARIZATION = 1e-6  # m/s; slip direction (u_t + eps s_ref) / |.| is defined at u_t = 0
 # The foot is a point for forces, but its rubber pad touches the ground on a patch
-# of a few millimetres (Hertz: about 8 mm radius for a 15 mm rubber ball under
-# 300 N), so the ground resists the foot's spin about the normal with up to
-# mu rho_s f_n, rho_s = (3 pi / 16) a for a Hertzian patch of radius a (assumed
+# of a few millimetres, so the ground resists the foot's spin about the normal
+# with up to mu rho_s f_n, rho_s = `params.robot.leg.foot_spin_radius` (assumed
 # 5 mm). Without it nothing but the rotors acts on yaw and the unbalanced
 # propeller drag spins the robot up without bound. The law is Coulomb,
-# regularized as tanh(spin / 0.05 rad/s): spin friction is not an event.
-SPIN_FRICTION_RADIUS = 0.005  # m
+# regularized as tanh(spin / SPIN_REGULARIZATION): spin friction is not an event.
 SPIN_REGULARIZATION = 0.05  # rad/s
 _SLIP_MODES = frozenset({ContactMode.RIGID_SLIP, ContactMode.COMPLIANT_SLIP})
 _RIGID_MODES = frozenset({ContactMode.RIGID_STICK, ContactMode.RIGID_SLIP})
@@ -475,7 +473,7 @@ class SRBPlant(_ContactResets):
     step_scale : multiplies every maximum sub-step (default 1; tests use < 1
         to check convergence).
     spin_friction : the foot pad's torsional friction (default True; see
-        `SPIN_FRICTION_RADIUS`). The SRB plant has no foot link, so the spin
+        `robot.leg.foot_spin_radius`). The SRB plant has no foot link, so the spin
         it resists is the trunk's about the contact normal.
     """
 
@@ -509,6 +507,7 @@ class SRBPlant(_ContactResets):
         if not isinstance(spin_friction, bool):
             raise TypeError(f"spin_friction must be a bool (got {type(spin_friction).__name__})")
         self.spin_friction = spin_friction
+        self.foot_spin_radius = params.robot.leg.foot_spin_radius  # m, rho_s
         self.srb = SRBModel(params, propeller_drag=True)
         key = _params_key(params, (self.joint_spring[0], self.joint_spring[1].tolist(), spin_friction))
         if key not in _FUNCTION_CACHE:
@@ -561,9 +560,9 @@ class SRBPlant(_ContactResets):
         tau_body = tau_ext
         if mode is not ContactMode.FLIGHT and self.spin_friction:
             # Torsional (spin) friction of the foot's contact patch about the normal,
-            # mu rho_s f_n at most, regularized near zero spin (see SPIN_FRICTION_RADIUS).
+            # mu rho_s f_n at most, regularized near zero spin (see robot.leg.foot_spin_radius).
             spin = ca.dot(normal, R @ omega)
-            tau_body = tau_ext - SPIN_FRICTION_RADIUS * mu * ca.tanh(spin / SPIN_REGULARIZATION) * ca.dot(normal, f) * normal
+            tau_body = tau_ext - self.foot_spin_radius * mu * ca.tanh(spin / SPIN_REGULARIZATION) * ca.dot(normal, f) * normal
         _, v_dot, _, omega_dot = self.srb.dynamics_sx(v, R, omega, f, thrust, r_c, F_ext, tau_body)
         q_ddot = (tau_joint + J.T @ (R.T @ f)) / J_m
         a_foot = v_dot + R @ (
@@ -1014,6 +1013,7 @@ class MultibodyPlant(_ContactResets):
         if not isinstance(spin_friction, bool):
             raise TypeError(f"spin_friction must be a bool (got {type(spin_friction).__name__})")
         self.spin_friction = spin_friction
+        self.foot_spin_radius = params.robot.leg.foot_spin_radius  # m, rho_s
         self.mass = params.robot.mass
         self.gravity = params.robot.gravity
         self.nx = self.nq + self.nv + 3
@@ -1082,7 +1082,7 @@ class MultibodyPlant(_ContactResets):
         law = self.terrain.patches[frame.patch].law
         n = frame.normal
         spin = float(n @ (J_foot[3:] @ v))
-        c_spin = SPIN_FRICTION_RADIUS * law.mu * math.tanh(spin / SPIN_REGULARIZATION) if self.spin_friction else 0.0
+        c_spin = self.foot_spin_radius * law.mu * math.tanh(spin / SPIN_REGULARIZATION) if self.spin_friction else 0.0
         G = J_f.T + J_foot[3:].T @ (-c_spin * np.outer(n, n))
         B = np.empty((self.nv, 3))
         for i in range(3):
