@@ -353,3 +353,12 @@ def test_wind_drag(params, tmp_path):
     extra = "[wind]\nmean_mps = [4.0, 0.0, 0.0]\ngust_std_mps = 0.0\ndrag_area_m2 = 0.05\n"
     result = simulate(params, _high_flight(tmp_path, extra, duration=0.01), ControllerOff(), progress=False)
     assert result.log["F_wind"][0] == pytest.approx([0.5 * 1.2 * 0.05 * 16.0, 0.0, 0.0])
+
+
+def test_contact_mode_without_a_frame_is_an_error(params):
+    """A contact mode needs the frame latched at touchdown; without one the plant refuses instead of using a zero normal."""
+    plant = SRBPlant(params, _flat(ContactLaw("rigid", mu=0.8)))
+    state = plant.reset(_initial(params, plant.leg, z=0.7))
+    state.mode = ContactMode.RIGID_STICK
+    with pytest.raises(ValueError, match="state.frame is None"):
+        plant.step(state, plant.zero_input, 0.0)

@@ -754,6 +754,9 @@ class SRBPlant(_ContactResets):
 
     def _fill_contact(self, state: HybridState, c: np.ndarray) -> None:
         frame = state.frame
+        if frame is None and state.mode is not ContactMode.FLIGHT:
+            # Without a frame the contact terms would use a zero anchor and normal, silently.
+            raise ValueError(f"state.mode is {state.mode.name} but state.frame is None: contact modes need the frame latched at touchdown")
         if frame is not None:
             c[0:3] = frame.anchor
             c[3:6] = frame.normal
