@@ -174,17 +174,21 @@ def _with_hfa(params, **changes):
 
 
 def test_default_touchdown_clip_keeps_the_axial_force_inside_the_friction_polygon(planner, params):
-    """At the clip radius the leg axis (foot -> CoM, flat ground, level trunk) lies in the allocator's friction polygon."""
+    """At the clip radius the leg axis (foot -> CoM, flat ground, level trunk) uses 60 % of the allocator's friction polygon."""
     mu_polygon = params.robot.limits.mu * math.cos(math.pi / params.hfa.friction_polygon_sides)
-    radius = params.hfa.touchdown_offset_max
-    assert radius < params.robot.l0
+    radius, l0 = params.hfa.touchdown_offset_max, params.robot.l0
+    assert radius < l0
     out = planner.foot_target([5.0, -3.0], [0.0, 0.0], np.eye(3))
     np.testing.assert_allclose(np.linalg.norm(out.r_td_xy_clipped), radius, rtol=1e-14)
+    np.testing.assert_allclose(out.r_td_xy_clipped / radius, out.r_td_xy / np.linalg.norm(out.r_td_xy), rtol=1e-14)
     assert out.shrink == 1.0  # reachable: the clip, not the workspace, limits the target
     p = out.p_foot_des
     tangential_over_normal = np.linalg.norm(p[:2]) / -p[2]
-    assert tangential_over_normal <= mu_polygon * (1 + 1e-3)
-    assert tangential_over_normal > 0.99 * mu_polygon  # the largest such offset, not a smaller one
+    assert tangential_over_normal == pytest.approx(radius / math.sqrt(l0**2 - radius**2), rel=1e-12)
+    assert tangential_over_normal == pytest.approx(0.6 * mu_polygon, rel=5e-3)
+    # Inside the clip the offset is the paper's, untouched.
+    small = planner.foot_target([0.3, 0.1], [0.0, 0.0], np.eye(3))
+    np.testing.assert_array_equal(small.r_td_xy_clipped, small.r_td_xy)
 
 
 def test_raibert_clip_to_l0_disk_and_reachable_shrink(params):

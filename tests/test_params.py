@@ -101,11 +101,16 @@ def test_bad_source_is_rejected(raw):
 
 @pytest.mark.parametrize(
     "field", ["robot.mass", "robot.leg_mass", "limits.tau_max", "limits.t_max", "leg.upper_length", "leg.lower_length",
-              "robot.l0", "rotors.arm_radius", "hfa.rate_hz"]
+              "robot.l0", "rotors.arm_radius", "hfa.rate_hz", "hfa.touchdown_offset_max"]
 )
 @pytest.mark.parametrize("value", [0.0, -1.0])
 def test_non_positive_masses_limits_lengths_are_rejected(raw, field, value):
     _rejects(_with(raw, field, value), field, "must be positive")
+
+
+def test_foot_spin_radius_may_be_zero_but_not_negative(raw):
+    _rejects(_with(raw, "leg.foot_spin_radius", -0.001), "leg.foot_spin_radius", "must be non-negative")
+    assert hp.validate(_with(raw, "leg.foot_spin_radius", 0.0)).robot.leg.foot_spin_radius == 0.0  # no spin friction
 
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])

@@ -362,3 +362,14 @@ def test_contact_mode_without_a_frame_is_an_error(params):
     state.mode = ContactMode.RIGID_STICK
     with pytest.raises(ValueError, match="state.frame is None"):
         plant.step(state, plant.zero_input, 0.0)
+
+
+def test_pack_input_rejects_wrong_shapes(params):
+    plant = SRBPlant(params, _flat(ContactLaw("rigid", mu=0.8)))
+    u = plant.pack_input(np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, 6.0]), r_point=np.array([7.0, 8.0, 9.0]))
+    np.testing.assert_array_equal(u[[0, 1, 2, 3, 4, 5, 15, 16, 17]], np.arange(1.0, 10.0))
+    assert not u[6:15].any()
+    with pytest.raises(ValueError, match=r"tau_m must have shape \(3,\)"):
+        plant.pack_input(1.0, np.zeros(3))
+    with pytest.raises(ValueError, match="F_ext"):
+        plant.pack_input(np.zeros(3), np.zeros(3), F_ext=np.zeros(2))

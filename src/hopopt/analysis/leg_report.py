@@ -50,6 +50,7 @@ class LegReport:
     workspace_slices: dict[str, dict[str, list[float]]] = field(repr=False)
     centroidal_inertia: dict[str, list[float]] = field(default_factory=dict)  # from the multibody model
     figure_path: str = ""
+    raibert_clip_m: float = math.inf  # radius the controller clips the offsets to, min(l0, hfa.touchdown_offset_max)
 
     @property
     def min_force_capacity_N(self) -> float:
@@ -86,9 +87,11 @@ class LegReport:
             f"  relative variation (%):            {np.array2string(100 * np.array(ci['relative_variation']), precision=2)}",
             f"  CoM shift in B at stance (mm):     {np.array2string(1e3 * np.array(ci['com_offset_stance_m']), precision=2, suppress_small=True)}",
         ]
-        lines.append("Raibert offsets eq:s2s_raibert for example velocities (v, v_des):")
+        clip = self.raibert_clip_m
+        lines.append(f"Raibert offsets eq:s2s_raibert for example velocities (v, v_des), before the clip at {clip:.3f} m:")
         for k, v in self.raibert_offset_examples_m.items():
-            lines.append(f"  {k:>22}: {v:+.4f} m")
+            note = f"  (clipped to {math.copysign(clip, v):+.4f} m)" if abs(v) > clip else ""
+            lines.append(f"  {k:>22}: {v:+.4f} m{note}")
         return "\n".join(lines)
 
 
@@ -175,6 +178,7 @@ def leg_report(params: Params, out_dir: str | Path) -> LegReport:
         raibert_reach_m=reach,
         raibert_offset_examples_m=examples,
         workspace_slices=slices,
+        raibert_clip_m=min(params.robot.l0, params.hfa.touchdown_offset_max),
     )
     inertia = MultibodyRobot(params).centroidal_inertia_report()
     report.centroidal_inertia = {

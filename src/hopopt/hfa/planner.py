@@ -25,14 +25,16 @@ Choices the paper leaves open, made here (each repeated where it is coded):
   away from the error.
 * **Touchdown offset clip (departure from the text).** The paper clips the
   offset to the disk of radius l0 (reachability only). Here the radius is
-  `min(l0, hfa.touchdown_offset_max)`; the default 0.160 m is (rounded down) the largest
-  offset whose leg axis, at touchdown on flat ground, lies inside the
-  allocator's friction polygon (`l0 mu_p / sqrt(1 + mu_p^2)`,
-  `mu_p = mu cos(pi / N)`), so the moment-free (axial) stance force is
-  feasible for `eq:stance_force_qp`. Beyond it the QP must give up roll/pitch
-  moment for friction, and on the indoor run's stop from 1.3 m/s lateral that
-  lost moment (about 12 N m against about 2 N m of rotor authority) tipped
-  the robot. Set `touchdown_offset_max = l0` for the paper's clip.
+  `min(l0, hfa.touchdown_offset_max)`; the default 0.100 m keeps the leg axis
+  at touchdown (flat ground, level trunk) at 60 % of the allocator's friction
+  polygon, `|f_t| / f_n = 0.6 mu cos(pi / N) = 0.22`, so the moment-free
+  (axial) stance force is feasible for `eq:stance_force_qp` with room left
+  for the attitude moment. With the paper's clip, stopping from 1.3 m/s
+  lateral put the foot 0.21 m out; the QP had to give up about 12 N m of
+  roll moment for friction, against about 2 N m of rotor authority, and the
+  robot tipped. At the polygon's edge (0.161 m) there was no room left for
+  the attitude moment and the indoor run still fell on 4 of 24 seeds; 0.100 m
+  fell on none of 48. Set `touchdown_offset_max = l0` for the paper's clip.
 * **Raibert frame.** The body-aligned horizontal frame H is the world frame
   turned by the current yaw; world velocities are rotated into it by
   `Rz(yaw)^T`. The clipped H-frame offset is put into the body-frame target
@@ -140,9 +142,10 @@ class FootTarget:
     """`eq:s2s_raibert` and the 3D foot target, in the body-aligned horizontal frame / body frame.
 
     r_td_xy (2,) m raw offset; r_td_xy_clipped (2,) m after the clip to the
-    disk of radius l0; p_foot_des_paper (3,) m the paper's 3D target;
-    p_foot_des (3,) m the reachable target actually tracked (equal to the
-    paper's unless the shrink acted); shrink in (0, 1] the kept fraction of
+    disk of radius min(l0, touchdown_offset_max); p_foot_des_paper (3,) m the
+    paper's 3D target built from the clipped offset (the paper's own when
+    touchdown_offset_max >= l0); p_foot_des (3,) m the reachable target
+    actually tracked (equal to p_foot_des_paper unless the shrink acted); shrink in (0, 1] the kept fraction of
     the clipped offset; q_des (3,) rad the IK of p_foot_des; reach_margin the
     IK margin of p_foot_des (>= 0: reachable).
     """

@@ -121,8 +121,8 @@ BAUMGARTE_RATE = 100.0  # rad/s; critically damped drift correction of the held-
 SLIP_REGULARIZATION = 1e-6  # m/s; slip direction (u_t + eps s_ref) / |.| is defined at u_t = 0
 # The foot is a point for forces, but its rubber pad touches the ground on a patch
 # of a few millimetres, so the ground resists the foot's spin about the normal
-# with up to mu rho_s f_n, rho_s = `params.robot.leg.foot_spin_radius` (assumed
-# 5 mm). Without it nothing but the rotors acts on yaw and the unbalanced
+# with up to mu rho_s f_n, rho_s = `params.robot.leg.foot_spin_radius` (5 mm
+# by default). Without it nothing but the rotors acts on yaw and the unbalanced
 # propeller drag spins the robot up without bound. The law is Coulomb,
 # regularized as tanh(spin / SPIN_REGULARIZATION): spin friction is not an event.
 SPIN_REGULARIZATION = 0.05  # rad/s
@@ -721,18 +721,19 @@ class SRBPlant(_ContactResets):
 
     @staticmethod
     def pack_input(tau_m, thrust_cmd, F_ext=None, tau_ext=None, F_point=None, r_point=None) -> np.ndarray:
-        """u (18,): hip torques, thrust commands, F_ext / tau_ext (W, about the CoM), a force F_point (W) at r_point (B)."""
+        """u (18,): hip torques, thrust commands, F_ext / tau_ext (W, about the CoM), a force F_point (W) at r_point (B).
+
+        Each given part must have shape (3,) (no broadcasting of scalars).
+        """
         u = np.zeros(NU)
-        u[0:3] = tau_m
-        u[3:6] = thrust_cmd
-        if F_ext is not None:
-            u[6:9] = F_ext
-        if tau_ext is not None:
-            u[9:12] = tau_ext
-        if F_point is not None:
-            u[12:15] = F_point
-        if r_point is not None:
-            u[15:18] = r_point
+        parts = (("tau_m", tau_m), ("thrust_cmd", thrust_cmd), ("F_ext", F_ext), ("tau_ext", tau_ext),
+                 ("F_point", F_point), ("r_point", r_point))  # fmt: skip
+        for k, (name, part) in enumerate(parts):
+            if part is None:
+                continue
+            if np.shape(part) != (3,):
+                raise ValueError(f"{name} must have shape (3,) (got {np.shape(part)})")
+            u[3 * k : 3 * k + 3] = part
         return u
 
     def reset(self, initial: InitialCondition) -> HybridState:
