@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from hopopt import params as hopopt_params
 from hopopt.hfa.planner import FOOT_TARGET_BISECTIONS, HFAPlanner
+from test_so3 import Rx, Ry, Rz  # hand-written elementary rotations, independent of hopopt.models.so3
 
 PROPERTY = settings(max_examples=500, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
@@ -26,19 +27,6 @@ def planner(params):
     return HFAPlanner(params)
 
 
-def Rx(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def Ry(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def Rz(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
 # --------------------------------------------------------------------------- #

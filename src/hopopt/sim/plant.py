@@ -275,6 +275,16 @@ class Plant(Protocol):
 # --------------------------------------------------------------------------- #
 
 
+def _check_plant_arguments(params, terrain, step_scale) -> None:
+    """The constructor arguments both plants share: types, and step_scale in (0, 4]."""
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+    if not isinstance(terrain, TerrainField):
+        raise TypeError(f"terrain must be a TerrainField (got {type(terrain).__name__})")
+    if not (math.isfinite(step_scale) and 0 < step_scale <= 4):
+        raise ValueError(f"step_scale must be in (0, 4] (got {step_scale})")
+
+
 class _ContactResets:
     """Event lists and reset maps common to both plants; subclasses provide the kinematics.
 
@@ -482,12 +492,7 @@ class SRBPlant(_ContactResets):
     def __init__(
         self, params: Params, terrain: TerrainField, joint_spring=None, step_scale: float = 1.0, spin_friction: bool = True
     ):
-        if not isinstance(params, Params):
-            raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
-        if not isinstance(terrain, TerrainField):
-            raise TypeError(f"terrain must be a TerrainField (got {type(terrain).__name__})")
-        if not (math.isfinite(step_scale) and 0 < step_scale <= 4):
-            raise ValueError(f"step_scale must be in (0, 4] (got {step_scale})")
+        _check_plant_arguments(params, terrain, step_scale)
         self.params = params
         self.terrain = terrain
         self.leg = Leg3RSR(params)
@@ -982,12 +987,7 @@ class MultibodyPlant(_ContactResets):
 
         from hopopt.models.multibody import MultibodyRobot
 
-        if not isinstance(params, Params):
-            raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
-        if not isinstance(terrain, TerrainField):
-            raise TypeError(f"terrain must be a TerrainField (got {type(terrain).__name__})")
-        if not (math.isfinite(step_scale) and 0 < step_scale <= 4):
-            raise ValueError(f"step_scale must be in (0, 4] (got {step_scale})")
+        _check_plant_arguments(params, terrain, step_scale)
         self._pin = pin
         self.params = params
         self.terrain = terrain
