@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import math
 import os
 import shutil
 import tempfile
@@ -37,7 +36,7 @@ import numpy as np
 from hopopt.codegen.build import LIBRARY_NAME, build_onboard
 from hopopt.codegen.export import export_onboard, fingerprint
 from hopopt.hfa.allocation import EPS_ABS, MAX_ITER
-from hopopt.hfa.controller import DIAGNOSTIC_KEYS
+from hopopt.hfa.controller import DIAGNOSTIC_KEYS, check_controller_options
 from hopopt.interface import Actuation, Command, StateEstimate
 from hopopt.params import Params
 
@@ -284,19 +283,6 @@ def _load_library(path: Path) -> ctypes.CDLL:
     return lib
 
 
-def _check_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter) -> tuple[bool, np.ndarray, float, int]:
-    if not isinstance(propellers_enabled, bool):
-        raise TypeError(f"propellers_enabled must be a bool (got {type(propellers_enabled).__name__})")
-    rp = np.asarray(roll_pitch_des, dtype=float)
-    if rp.shape != (2,) or not np.all(np.isfinite(rp)) or np.any(np.abs(rp) >= math.pi / 2):
-        raise ValueError(f"roll_pitch_des must be two finite angles in (-pi/2, pi/2) rad (got {roll_pitch_des!r})")
-    if isinstance(eps_abs, bool) or not isinstance(eps_abs, (int, float, np.floating)) or not (math.isfinite(eps_abs) and eps_abs > 0):
-        raise ValueError(f"eps_abs must be positive (got {eps_abs!r})")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-        raise ValueError(f"max_iter must be a positive integer (got {max_iter!r})")
-    return propellers_enabled, rp, float(eps_abs), int(max_iter)
-
-
 class OnboardHFA:
     """One workspace of the built onboard library.
 
@@ -315,7 +301,7 @@ class OnboardHFA:
         path = Path(library)
         if not path.is_file():
             raise FileNotFoundError(f"onboard library {str(path)!r} not found (build it with hopopt.codegen.build_onboard)")
-        propellers_enabled, rp, eps_abs, max_iter = _check_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter)
+        propellers_enabled, rp, eps_abs, max_iter = check_controller_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter)
         self.library_path = path
         self._lib = _load_library(path)
         self.fingerprint: str = self._lib.hfa_fingerprint().decode()
@@ -454,7 +440,7 @@ class OnboardHFAController:
     ):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
-        propellers_enabled, rp, eps_abs, max_iter = _check_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter)
+        propellers_enabled, rp, eps_abs, max_iter = check_controller_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter)
         self.params = params
         self.rate_hz: float = params.hfa.rate_hz
         self.propellers_enabled = propellers_enabled

@@ -129,6 +129,23 @@ def _is_real(value) -> bool:
     return isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
 
 
+def check_controller_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter) -> tuple[bool, np.ndarray, float, int]:
+    """The `HFAController` constructor options (shared with the onboard twin), checked and normalized.
+
+    Returns (propellers_enabled, roll_pitch_des (2,) rad, eps_abs, max_iter).
+    """
+    if not isinstance(propellers_enabled, bool):
+        raise TypeError(f"propellers_enabled must be a bool (got {type(propellers_enabled).__name__})")
+    rp = np.asarray(roll_pitch_des, dtype=float)
+    if rp.shape != (2,) or not np.all(np.isfinite(rp)) or np.any(np.abs(rp) >= math.pi / 2):
+        raise ValueError(f"roll_pitch_des must be two finite angles in (-pi/2, pi/2) rad (got {roll_pitch_des!r})")
+    if isinstance(eps_abs, bool) or not isinstance(eps_abs, (int, float, np.floating)) or not (math.isfinite(eps_abs) and eps_abs > 0):
+        raise ValueError(f"eps_abs must be positive (got {eps_abs!r})")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise ValueError(f"max_iter must be a positive integer (got {max_iter!r})")
+    return propellers_enabled, rp, float(eps_abs), int(max_iter)
+
+
 class HFAController:
     """The HFA controller; implements `hopopt.interface.Controller`.
 
@@ -152,11 +169,7 @@ class HFAController:
     ):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
-        if not isinstance(propellers_enabled, bool):
-            raise TypeError(f"propellers_enabled must be a bool (got {type(propellers_enabled).__name__})")
-        rp = np.asarray(roll_pitch_des, dtype=float)
-        if rp.shape != (2,) or not np.all(np.isfinite(rp)) or np.any(np.abs(rp) >= math.pi / 2):
-            raise ValueError(f"roll_pitch_des must be two finite angles in (-pi/2, pi/2) rad (got {roll_pitch_des!r})")
+        propellers_enabled, rp, eps_abs, max_iter = check_controller_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter)
         self.params = params
         self.rate_hz: float = params.hfa.rate_hz
         self.propellers_enabled = propellers_enabled
