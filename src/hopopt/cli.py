@@ -19,7 +19,10 @@ def _params_show(args) -> int:
     params = load(args.file)
     rows = [("name", "value", "unit", "source", "reason")]
     for name, q in params.rows():
-        value = ", ".join(f"{x:g}" for x in q.value) if isinstance(q.value, tuple) else f"{q.value:g}"
+        if isinstance(q.value, tuple):
+            value = ", ".join(f"{x:g}" for x in q.value)
+        else:
+            value = q.value if isinstance(q.value, str) else f"{q.value:g}"
         rows.append((name, value, q.unit, q.source, q.reason))
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     print(f"# {params.source_path}")

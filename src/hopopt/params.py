@@ -32,6 +32,10 @@ __all__ = [
     "RobotParams",
     "HFAGains",
     "Params",
+    "AttitudeGains",
+    "GAIN_UNITS",
+    "attitude_gains",
+    "with_values",
     "load",
     "default_config_path",
     "validate",
@@ -161,12 +165,12 @@ class HFAGains:
     k_z: float  # N/m
     b_z: float  # N s/m
     k_E: float  # 1/m
-    K_R_stance: float  # N m/rad
-    K_omega_stance: float  # N m s/rad
+    K_R_stance: float  # N m/rad ("moment") or 1/s^2 ("per_inertia"), see `attitude_gains`
+    K_omega_stance: float  # N m s/rad ("moment") or 1/s ("per_inertia")
     tau_rp_max_stance: float  # N m
-    K_R_flight: float
-    K_omega_flight: float
-    tau_rp_max_flight: float
+    K_R_flight: float  # N m/rad or 1/s^2, as gain_units says
+    K_omega_flight: float  # N m s/rad or 1/s
+    tau_rp_max_flight: float  # N m
     k_v: float  # s
     k_r: float  # s
     touchdown_offset_max: float  # m, Raibert offset clip radius is min(l0, this)
@@ -174,6 +178,7 @@ class HFAGains:
     joint_kp_flight: float  # N m/rad
     joint_kd_flight: float  # N m s/rad
     residual_regularization: float  # m^2, weighs ||delta_t||^2 against the moment error
+    gain_units: str  # "moment" or "per_inertia": how Table I's attitude gains are read (`attitude_gains`)
 
 
 @dataclass(frozen=True)
@@ -192,7 +197,8 @@ class Params:
 
 # --------------------------------------------------------------------------- #
 # Schema: section -> name -> (kind, unit, rule)
-#   kind: "float", "int", ("vec", n)
+#   kind: "float", "int", ("vec", n), ("choice", options)
+#   unit: one unit, or a tuple of the units allowed (checked against each other in `_cross_checks`)
 #   rule: "positive", "nonnegative", "any", "sign", "fraction"
 # --------------------------------------------------------------------------- #
 
@@ -238,11 +244,11 @@ _SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "k_z": ("float", "N/m", "positive"),
         "b_z": ("float", "N s/m", "nonnegative"),
         "k_E": ("float", "1/m", "nonnegative"),
-        "K_R_stance": ("float", "N m/rad", "positive"),
-        "K_omega_stance": ("float", "N m s/rad", "nonnegative"),
+        "K_R_stance": ("float", ("N m/rad", "1/s^2"), "positive"),
+        "K_omega_stance": ("float", ("N m s/rad", "1/s"), "nonnegative"),
         "tau_rp_max_stance": ("float", "N m", "positive"),
-        "K_R_flight": ("float", "N m/rad", "positive"),
-        "K_omega_flight": ("float", "N m s/rad", "nonnegative"),
+        "K_R_flight": ("float", ("N m/rad", "1/s^2"), "positive"),
+        "K_omega_flight": ("float", ("N m s/rad", "1/s"), "nonnegative"),
         "tau_rp_max_flight": ("float", "N m", "positive"),
         "k_v": ("float", "s", "nonnegative"),
         "k_r": ("float", "s", "nonnegative"),
@@ -251,8 +257,17 @@ _SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "joint_kp_flight": ("float", "N m/rad", "positive"),
         "joint_kd_flight": ("float", "N m s/rad", "nonnegative"),
         "residual_regularization": ("float", "m^2", "positive"),
+        "gain_units": (("choice", ("moment", "per_inertia")), "-", "any"),
     },
 }
+
+# How Table I's attitude gains are read (`hfa.gain_units`), with the unit each
+# reading gives K_R and K_omega in the file.
+GAIN_UNITS: dict[str, tuple[str, str]] = {
+    "moment": ("N m/rad", "N m s/rad"),  # moment per rad and per rad/s
+    "per_inertia": ("1/s^2", "1/s"),  # angular acceleration per rad and per rad/s, times the inertia
+}
+_ATTITUDE_GAINS = ("K_R_stance", "K_omega_stance", "K_R_flight", "K_omega_flight")
 
 _SOURCES = ("paper", "assumed")
 _ENTRY_KEYS = {"value", "unit", "source", "reason"}
@@ -291,13 +306,20 @@ def _parse_entry(name: str, entry: Any, kind: Any, unit: str, rule: str) -> Quan
     missing = _ENTRY_KEYS - set(entry)
     if missing:
         _fail(name, f"missing key(s) {sorted(missing)}")
-    if entry["unit"] != unit:
+    if isinstance(unit, tuple):
+        if entry["unit"] not in unit:
+            _fail(name, f"unit must be one of {unit!r} (got {entry['unit']!r})")
+    elif entry["unit"] != unit:
         _fail(name, f"unit must be {unit!r} (got {entry['unit']!r})")
     if entry["source"] not in _SOURCES:
         _fail(name, f"source must be one of {_SOURCES} (got {entry['source']!r})")
     if not isinstance(entry["reason"], str) or not entry["reason"].strip():
         _fail(name, "reason must be a non-empty string")
     raw = entry["value"]
+    if isinstance(kind, tuple) and kind[0] == "choice":
+        if raw not in kind[1]:
+            _fail(name, f"must be one of {list(kind[1])} (got {raw!r})")
+        return Quantity(raw, entry["unit"], entry["source"], entry["reason"])
     if isinstance(kind, tuple):
         n = kind[1]
         if not isinstance(raw, list) or len(raw) != n:
@@ -382,6 +404,10 @@ def _cross_checks(q: dict[str, Quantity]) -> None:
         _fail("hfa.delta_td", f"must be below robot.l0 ({v['hfa.delta_td']} >= {l0})")
     if v["hfa.h_des"] <= l0:
         _fail("hfa.h_des", f"apex height must exceed robot.l0 = {l0} m to leave the ground (got {v['hfa.h_des']})")
+    reading = v["hfa.gain_units"]
+    for name, unit in zip(_ATTITUDE_GAINS, GAIN_UNITS[reading] * 2):
+        if q[f"hfa.{name}"].unit != unit:
+            _fail(f"hfa.{name}", f"unit must be {unit!r} with hfa.gain_units = {reading!r} (got {q['hfa.' + name].unit!r})")
     if v["hfa.friction_polygon_sides"] < 3:
         _fail("hfa.friction_polygon_sides", f"must be at least 3 (got {v['hfa.friction_polygon_sides']})")
     for name in ("leg.chain_azimuths", "rotors.azimuths"):
@@ -465,3 +491,133 @@ def load(path: str | Path | None = None) -> Params:
     except tomllib.TOMLDecodeError as err:
         raise ParameterError(f"file {path}: not valid TOML ({err})") from None
     return validate(data, str(path))
+
+
+# --------------------------------------------------------------------------- #
+# Readings of Table I's attitude gains
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True)
+class AttitudeGains:
+    """The (roll, pitch) gains of `eq:pd_attitude` for one phase, as moments.
+
+    K_R (2,) N m/rad and K_omega (2,) N m s/rad about the body x and y axes;
+    tau_rp_max N m (Table I's saturation); reading: `hfa.gain_units`;
+    inertia_rp (2,) kg m^2: the inertia the gains were multiplied with
+    ("per_inertia"), or the robot's for reference ("moment").
+    """
+
+    phase: str
+    K_R: np.ndarray
+    K_omega: np.ndarray
+    tau_rp_max: float
+    reading: str
+    inertia_rp: np.ndarray
+
+
+def attitude_gains(params: Params, phase: str) -> AttitudeGains:
+    """Table I's attitude gains of `phase` ("stance" or "flight") as moment gains, by `hfa.gain_units`.
+
+    "moment": K_R, K_omega are N m/rad and N m s/rad as written. "per_inertia":
+    they are angular-acceleration gains (1/s^2, 1/s) and are multiplied by the
+    centroidal roll and pitch inertia `robot.inertia` (diagonal entries, body
+    frame), the inertia the paper's SRB design model `eq:srb_rot` uses. The
+    controller and the stability analysis both read the gains through this
+    function, so they cannot disagree on a reading.
+    """
+    if phase not in ("stance", "flight"):
+        raise ValueError(f"phase must be 'stance' or 'flight' (got {phase!r})")
+    gains = params.hfa
+    K_R = getattr(gains, f"K_R_{phase}")
+    K_omega = getattr(gains, f"K_omega_{phase}")
+    inertia_rp = np.array([params.robot.inertia[0, 0], params.robot.inertia[1, 1]])
+    scale = inertia_rp if gains.gain_units == "per_inertia" else np.ones(2)
+    return AttitudeGains(
+        phase=phase,
+        K_R=_readonly(K_R * scale),
+        K_omega=_readonly(K_omega * scale),
+        tau_rp_max=getattr(gains, f"tau_rp_max_{phase}"),
+        reading=gains.gain_units,
+        inertia_rp=_readonly(inertia_rp),
+    )
+
+
+# --------------------------------------------------------------------------- #
+# Changed copies (gain and parameter maps)
+# --------------------------------------------------------------------------- #
+
+
+def _split_path(path: str) -> tuple[str, slice | int | None]:
+    """"robot.inertia_diag[0:2]" -> ("robot.inertia_diag", slice(0, 2)); "hfa.k_z" -> ("hfa.k_z", None)."""
+    if not isinstance(path, str) or not path:
+        raise ParameterError(f"parameter path must be a non-empty string like 'hfa.K_omega_flight' (got {path!r})")
+    if "[" not in path:
+        return path, None
+    name, _, rest = path.partition("[")
+    if not rest.endswith("]"):
+        raise ParameterError(f"{path}: an index must look like [i] or [lo:hi]")
+    inner = rest[:-1]
+    try:
+        if ":" in inner:
+            lo, hi = inner.split(":", 1)
+            return name, slice(int(lo) if lo else None, int(hi) if hi else None)
+        return name, int(inner)
+    except ValueError:
+        raise ParameterError(f"{path}: an index must look like [i] or [lo:hi] with integers") from None
+
+
+def scalar_path_value(params: Params, path: str) -> float:
+    """The value at a dotted parameter path (a scalar, or the first entry of a vector slice)."""
+    name, index = _split_path(path)
+    if name not in params.quantities:
+        raise ParameterError(f"{path}: no such parameter (see `hopopt params show`)")
+    value = params.quantities[name].value
+    if isinstance(value, tuple):
+        if index is None:
+            raise ParameterError(f"{path}: is a vector of {len(value)}; address an entry or a slice, e.g. {name}[0]")
+        picked = value[index]
+        picked = picked if isinstance(picked, tuple) else (picked,)
+        if not picked:
+            raise ParameterError(f"{path}: the slice selects no entry of the {len(value)}-vector")
+        return float(picked[0])
+    if index is not None:
+        raise ParameterError(f"{path}: {name} is a scalar; drop the index")
+    if isinstance(value, str) or isinstance(value, bool):
+        raise ParameterError(f"{path}: is not a numeric parameter (value {value!r})")
+    return float(value)
+
+
+def with_values(params: Params, values: dict[str, float]) -> Params:
+    """A validated copy of `params` with scalars changed, by dotted TOML path.
+
+    A path names a scalar (`hfa.K_omega_flight`), one entry of a vector
+    (`robot.inertia_diag[0]`) or a slice set to one value
+    (`robot.inertia_diag[0:2]`, roll and pitch together). The copy goes through
+    the same validation as a file, so a value the loader would reject raises
+    `ParameterError` naming the field and the rule. Unit and provenance are
+    kept; the reason says the value was changed.
+    """
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+    data: dict[str, dict[str, dict]] = {}
+    for dotted, quantity in params.quantities.items():
+        section, name = dotted.split(".", 1)
+        value = list(quantity.value) if isinstance(quantity.value, tuple) else quantity.value
+        data.setdefault(section, {})[name] = {"value": value, "unit": quantity.unit, "source": quantity.source, "reason": quantity.reason}
+    for path, new in values.items():
+        scalar_path_value(params, path)  # checks the path
+        if isinstance(new, bool) or not isinstance(new, (int, float, np.floating, np.integer)):
+            raise ParameterError(f"{path}: value must be a number (got {type(new).__name__} {new!r})")
+        name, index = _split_path(path)
+        section, key = name.split(".", 1)
+        entry = data[section][key]
+        if index is None:
+            entry["value"] = int(new) if isinstance(entry["value"], int) and float(new).is_integer() else float(new)
+        else:
+            vector = entry["value"]
+            picked = range(len(vector))[index]
+            for i in picked if isinstance(picked, range) else [picked]:
+                vector[i] = float(new)
+        entry["reason"] = f"changed from the file for a parameter map ({entry['reason']})"
+    return validate(data, f"{params.source_path} (changed: {', '.join(f'{k}={v!r}' for k, v in values.items())})")

@@ -16,7 +16,9 @@ Choices the paper leaves open, made here (each repeated where it is coded):
   each touchdown so it cannot drift; refreshing the anchor every tick is the
   limit of that and needs no ground height (unknown to the controller on
   slopes and steps). `p_z_dot` is the estimator's world vertical velocity.
-* **Attitude gains.** K_R and K_omega are diag(k, k, 0): the yaw gains are
+* **Attitude gains.** K_R and K_omega are diag(k_roll, k_pitch, 0) in N m/rad and
+  N m s/rad, read from Table I by `hfa.gain_units` (`hopopt.params.attitude_gains`:
+  as written, or per unit roll/pitch inertia); the yaw gains are
   zero (yaw is uncontrolled, `R_des` keeps the current yaw), so the body-frame
   moment `tau_b_des` has no z component. `omega_des = 0`.
 * **Moment saturation.** The (roll, pitch) moment is saturated on its
@@ -69,7 +71,7 @@ from hopopt.checks import finite_matrix, finite_vector
 from hopopt.models._casadi import BufferedFunction
 from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.models.so3 import attitude_error_sx, rpy_to_R_sx
-from hopopt.params import Params
+from hopopt.params import Params, attitude_gains
 
 __all__ = [
     "BufferedFunction",
@@ -188,8 +190,8 @@ def attitude_moment_sx(R, omega, roll_pitch_des, K_R, K_omega, tau_rp_max):
     """`eq:pd_attitude` with yaw left free and the (roll, pitch) moment norm saturated.
 
     R (3, 3) body to world; omega (3,) rad/s body; roll_pitch_des (2,) rad;
-    K_R (N m/rad), K_omega (N m s/rad), tau_rp_max (N m) scalars (the roll and
-    pitch gains; the yaw gains are zero). Returns (tau_b_des, tau_des, e_R,
+    K_R (N m/rad), K_omega (N m s/rad): scalars or (2,) roll and pitch gains
+    (the yaw gains are zero); tau_rp_max (N m) scalar. Returns (tau_b_des, tau_des, e_R,
     R_des, saturated).
     """
     yaw = yaw_of_sx(R)
@@ -336,9 +338,12 @@ class HFAPlanner:
         )
 
         stance = phase >= 0.5
-        K_R = ca.if_else(stance, gains.K_R_stance, gains.K_R_flight)
-        K_omega = ca.if_else(stance, gains.K_omega_stance, gains.K_omega_flight)
-        tau_rp_max = ca.if_else(stance, gains.tau_rp_max_stance, gains.tau_rp_max_flight)
+        # Table I's gains as moments, by the reading `hfa.gain_units` (one function for
+        # the controller and the stability analysis); (2,) per axis, roll and pitch.
+        gains_stance, gains_flight = attitude_gains(self.params, "stance"), attitude_gains(self.params, "flight")
+        K_R = ca.if_else(stance, ca.DM(gains_stance.K_R), ca.DM(gains_flight.K_R))
+        K_omega = ca.if_else(stance, ca.DM(gains_stance.K_omega), ca.DM(gains_flight.K_omega))
+        tau_rp_max = ca.if_else(stance, gains_stance.tau_rp_max, gains_flight.tau_rp_max)
         attitude = ca.Function(
             "hfa_attitude_moment",
             [R, omega, roll_pitch_des, phase],
