@@ -178,3 +178,74 @@ def test_console_script_is_installed():
     result = subprocess.run([sys.executable, "-m", "hopopt.cli", "params", "check", str(hp.default_config_path())],
                             capture_output=True, text=True, cwd="/")
     assert result.returncode == 0, result.stderr
+
+
+# --------------------------------------------------------------------------- #
+# Readings of Table I's attitude gains, changed copies by dotted path
+# --------------------------------------------------------------------------- #
+
+
+def _per_inertia(raw: dict, phase: str) -> dict:
+    data = _with(raw, f"hfa.gain_units_{phase}", "per_inertia")
+    data = _with(data, f"hfa.K_R_{phase}", "1/s^2", key="unit")
+    return _with(data, f"hfa.K_omega_{phase}", "1/s", key="unit")
+
+
+def test_attitude_gains_moment_reading_is_table_one_as_written(raw):
+    p = hp.validate(raw)
+    for phase, (k_r, k_w) in {"stance": (100.0, 1.0), "flight": (60.0, 40.0)}.items():
+        gains = hp.attitude_gains(p, phase)
+        assert gains.reading == "moment"
+        np.testing.assert_array_equal(gains.K_R, [k_r, k_r])
+        np.testing.assert_array_equal(gains.K_omega, [k_w, k_w])
+
+
+def test_attitude_gains_per_inertia_multiply_by_each_axis_inertia(raw):
+    # Unequal roll and pitch inertia: each axis is scaled with its own moment.
+    data = _with(_per_inertia(raw, "flight"), "robot.inertia_diag", [0.04, 0.05, 0.03])
+    p = hp.validate(data)
+    flight, stance = hp.attitude_gains(p, "flight"), hp.attitude_gains(p, "stance")
+    np.testing.assert_allclose(flight.K_R, [60 * 0.04, 60 * 0.05], rtol=1e-15)
+    np.testing.assert_allclose(flight.K_omega, [40 * 0.04, 40 * 0.05], rtol=1e-15)
+    np.testing.assert_array_equal(stance.K_R, [100.0, 100.0])  # the other phase keeps its own reading
+    # The moment PD on I is the per-inertia PD on 1: K / I is what was written.
+    np.testing.assert_allclose(flight.K_R / flight.inertia_rp, 60.0)
+
+
+def test_gain_units_must_match_the_units_written(raw):
+    _rejects(_with(raw, "hfa.gain_units_flight", "per_inertia"), "hfa.K_R_flight", "'1/s^2'")
+    _rejects(_with(raw, "hfa.K_omega_stance", "1/s", key="unit"), "hfa.K_omega_stance", "'N m s/rad'")
+    _rejects(_with(raw, "hfa.gain_units_stance", "per_mass"), "hfa.gain_units_stance", "must be one of")
+    with pytest.raises(ValueError, match="phase"):
+        hp.attitude_gains(hp.validate(raw), "hover")
+
+
+def test_with_values_changes_scalars_entries_and_slices_and_validates(params):
+    changed = hp.with_values(params, {"hfa.K_omega_flight": 1.8, "robot.inertia_diag[0:2]": 0.06, "robot.inertia_offdiag[2]": 0.001})
+    assert changed.hfa.K_omega_flight == 1.8 and params.hfa.K_omega_flight == 40.0  # the original is untouched
+    np.testing.assert_array_equal(np.diag(changed.robot.inertia), [0.06, 0.06, 0.03])
+    assert changed.robot.inertia[1, 2] == 0.001 and changed.robot.inertia[2, 1] == 0.001
+    assert hp.scalar_path_value(changed, "robot.inertia_diag[1]") == 0.06
+    # Everything not named is the same parameter set.
+    same = hp.with_values(params, {})
+    assert same.hfa == params.hfa
+    assert {k: q.value for k, q in same.quantities.items()} == {k: q.value for k, q in params.quantities.items()}
+    assert hp.with_values(params, {"hfa.friction_polygon_sides": 12}).hfa.friction_polygon_sides == 12
+
+
+@pytest.mark.parametrize(
+    "values, words",
+    [
+        ({"hfa.nope": 1.0}, "hfa.nope: no such parameter"),
+        ({"robot.inertia_diag": 0.05}, "is a vector of 3"),
+        ({"hfa.k_z[0]": 5.0}, "is a scalar"),
+        ({"hfa.gain_units_flight": 1.0}, "is not a numeric parameter"),
+        ({"hfa.k_z": -1.0}, "hfa.k_z: must be positive"),
+        ({"robot.inertia_diag[0:2]": 0.001}, "triangle inequality"),  # the loader's cross-checks run too
+        ({"hfa.k_z": "big"}, "must be a number"),
+        ({"robot.inertia_diag[x]": 1.0}, "index must look like"),
+    ],
+)
+def test_with_values_rejects_what_the_loader_would(params, values, words):
+    with pytest.raises(hp.ParameterError, match=words.replace("[", r"\[")):
+        hp.with_values(params, values)

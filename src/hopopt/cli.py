@@ -2,7 +2,8 @@
 
 Sub-commands (the CLI, `hopopt.experiment` and the studies are the only places
 that wire controllers and the simulator together): `params show|check`,
-`leg report`, `run`, `codegen`, `compare`.
+`leg report`, `run`, `codegen`, `compare`, `stability margins|orbit|map`
+(in `hopopt.cli_stability`).
 """
 
 from __future__ import annotations
@@ -155,6 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_gen.add_argument("--no-build", action="store_true", help="only write the sources and print the build commands")
     p_gen.add_argument("--config", default=None, help="parameter file (default: packaged)")
     p_gen.set_defaults(func=_codegen)
+
+    from hopopt.cli_stability import add_parser as add_stability
+
+    add_stability(sub)
     return parser
 
 

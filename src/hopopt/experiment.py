@@ -37,6 +37,35 @@ def make_controller(name: str, params: Params, propellers_enabled: bool = True) 
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 
 
+STABILITY_CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "nmpc")  # what the orbit analysis can use
+
+
+@dataclass(frozen=True)
+class ControllerFactory:
+    """A picklable `Callable[[Params], Controller]` by name, for the stability analysis and its maps.
+
+    The MPC baselines decide from the wall clock whether a solve was late
+    (`loop.solve_deadline_ms`); a return map has to be a function of the
+    state, so here the deadline is off (every solve is applied) unless
+    `wallclock_deadlines` is set.
+    """
+
+    name: str
+    wallclock_deadlines: bool = False
+
+    def __post_init__(self):
+        if self.name not in STABILITY_CONTROLLERS:
+            raise ValueError(f"controller {self.name!r} cannot be used by the stability analysis; choose one of {', '.join(STABILITY_CONTROLLERS)}")
+
+    def __call__(self, params: Params) -> Controller:
+        if self.name in ("mpc", "nmpc") and not self.wallclock_deadlines:
+            from hopopt.mpc import load_settings, make_controller as make_baseline, with_overrides
+
+            settings = with_overrides(load_settings(), {"loop.solve_deadline_ms": float("inf")})
+            return make_baseline(self.name, params, settings)
+        return make_controller(self.name, params)
+
+
 @dataclass(frozen=True)
 class RunRequest:
     """One closed-loop run: scenario name or path, controller, plant, sensing, seed, duration (s)."""

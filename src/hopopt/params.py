@@ -178,7 +178,8 @@ class HFAGains:
     joint_kp_flight: float  # N m/rad
     joint_kd_flight: float  # N m s/rad
     residual_regularization: float  # m^2, weighs ||delta_t||^2 against the moment error
-    gain_units: str  # "moment" or "per_inertia": how Table I's attitude gains are read (`attitude_gains`)
+    gain_units_stance: str  # "moment" or "per_inertia": how Table I's stance attitude gains are read (`attitude_gains`)
+    gain_units_flight: str  # the same for the flight attitude gains
 
 
 @dataclass(frozen=True)
@@ -257,17 +258,18 @@ _SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "joint_kp_flight": ("float", "N m/rad", "positive"),
         "joint_kd_flight": ("float", "N m s/rad", "nonnegative"),
         "residual_regularization": ("float", "m^2", "positive"),
-        "gain_units": (("choice", ("moment", "per_inertia")), "-", "any"),
+        "gain_units_stance": (("choice", ("moment", "per_inertia")), "-", "any"),
+        "gain_units_flight": (("choice", ("moment", "per_inertia")), "-", "any"),
     },
 }
 
-# How Table I's attitude gains are read (`hfa.gain_units`), with the unit each
-# reading gives K_R and K_omega in the file.
+# How Table I's attitude gains are read (`hfa.gain_units_stance`,
+# `hfa.gain_units_flight`), with the unit each reading gives K_R and K_omega in the file.
 GAIN_UNITS: dict[str, tuple[str, str]] = {
     "moment": ("N m/rad", "N m s/rad"),  # moment per rad and per rad/s
     "per_inertia": ("1/s^2", "1/s"),  # angular acceleration per rad and per rad/s, times the inertia
 }
-_ATTITUDE_GAINS = ("K_R_stance", "K_omega_stance", "K_R_flight", "K_omega_flight")
+
 
 _SOURCES = ("paper", "assumed")
 _ENTRY_KEYS = {"value", "unit", "source", "reason"}
@@ -404,10 +406,11 @@ def _cross_checks(q: dict[str, Quantity]) -> None:
         _fail("hfa.delta_td", f"must be below robot.l0 ({v['hfa.delta_td']} >= {l0})")
     if v["hfa.h_des"] <= l0:
         _fail("hfa.h_des", f"apex height must exceed robot.l0 = {l0} m to leave the ground (got {v['hfa.h_des']})")
-    reading = v["hfa.gain_units"]
-    for name, unit in zip(_ATTITUDE_GAINS, GAIN_UNITS[reading] * 2):
-        if q[f"hfa.{name}"].unit != unit:
-            _fail(f"hfa.{name}", f"unit must be {unit!r} with hfa.gain_units = {reading!r} (got {q['hfa.' + name].unit!r})")
+    for phase in ("stance", "flight"):
+        reading = v[f"hfa.gain_units_{phase}"]
+        for name, unit in zip((f"hfa.K_R_{phase}", f"hfa.K_omega_{phase}"), GAIN_UNITS[reading]):
+            if q[name].unit != unit:
+                _fail(name, f"unit must be {unit!r} with hfa.gain_units_{phase} = {reading!r} (got {q[name].unit!r})")
     if v["hfa.friction_polygon_sides"] < 3:
         _fail("hfa.friction_polygon_sides", f"must be at least 3 (got {v['hfa.friction_polygon_sides']})")
     for name in ("leg.chain_azimuths", "rotors.azimuths"):
@@ -503,7 +506,7 @@ class AttitudeGains:
     """The (roll, pitch) gains of `eq:pd_attitude` for one phase, as moments.
 
     K_R (2,) N m/rad and K_omega (2,) N m s/rad about the body x and y axes;
-    tau_rp_max N m (Table I's saturation); reading: `hfa.gain_units`;
+    tau_rp_max N m (Table I's saturation); reading: `hfa.gain_units_<phase>`;
     inertia_rp (2,) kg m^2: the inertia the gains were multiplied with
     ("per_inertia"), or the robot's for reference ("moment").
     """
@@ -517,7 +520,7 @@ class AttitudeGains:
 
 
 def attitude_gains(params: Params, phase: str) -> AttitudeGains:
-    """Table I's attitude gains of `phase` ("stance" or "flight") as moment gains, by `hfa.gain_units`.
+    """Table I's attitude gains of `phase` ("stance" or "flight") as moment gains, by `hfa.gain_units_<phase>`.
 
     "moment": K_R, K_omega are N m/rad and N m s/rad as written. "per_inertia":
     they are angular-acceleration gains (1/s^2, 1/s) and are multiplied by the
@@ -532,13 +535,14 @@ def attitude_gains(params: Params, phase: str) -> AttitudeGains:
     K_R = getattr(gains, f"K_R_{phase}")
     K_omega = getattr(gains, f"K_omega_{phase}")
     inertia_rp = np.array([params.robot.inertia[0, 0], params.robot.inertia[1, 1]])
-    scale = inertia_rp if gains.gain_units == "per_inertia" else np.ones(2)
+    reading = getattr(gains, f"gain_units_{phase}")
+    scale = inertia_rp if reading == "per_inertia" else np.ones(2)
     return AttitudeGains(
         phase=phase,
         K_R=_readonly(K_R * scale),
         K_omega=_readonly(K_omega * scale),
         tau_rp_max=getattr(gains, f"tau_rp_max_{phase}"),
-        reading=gains.gain_units,
+        reading=reading,
         inertia_rp=_readonly(inertia_rp),
     )
 

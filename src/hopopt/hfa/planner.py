@@ -17,7 +17,7 @@ Choices the paper leaves open, made here (each repeated where it is coded):
   limit of that and needs no ground height (unknown to the controller on
   slopes and steps). `p_z_dot` is the estimator's world vertical velocity.
 * **Attitude gains.** K_R and K_omega are diag(k_roll, k_pitch, 0) in N m/rad and
-  N m s/rad, read from Table I by `hfa.gain_units` (`hopopt.params.attitude_gains`:
+  N m s/rad, read from Table I by `hfa.gain_units_stance|flight` (`hopopt.params.attitude_gains`:
   as written, or per unit roll/pitch inertia); the yaw gains are
   zero (yaw is uncontrolled, `R_des` keeps the current yaw), so the body-frame
   moment `tau_b_des` has no z component. `omega_des = 0`.
@@ -338,7 +338,7 @@ class HFAPlanner:
         )
 
         stance = phase >= 0.5
-        # Table I's gains as moments, by the reading `hfa.gain_units` (one function for
+        # Table I's gains as moments, by the readings `hfa.gain_units_<phase>` (one function for
         # the controller and the stability analysis); (2,) per axis, roll and pitch.
         gains_stance, gains_flight = attitude_gains(self.params, "stance"), attitude_gains(self.params, "flight")
         K_R = ca.if_else(stance, ca.DM(gains_stance.K_R), ca.DM(gains_flight.K_R))
