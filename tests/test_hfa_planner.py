@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from hopopt import params as hopopt_params
 from hopopt.hfa.planner import FOOT_TARGET_BISECTIONS, HFAPlanner
+from hopopt.params import with_gain_reading
 from test_so3 import Rx, Ry, Rz  # hand-written elementary rotations, independent of hopopt.models.so3
 
 PROPERTY = settings(max_examples=500, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
@@ -82,8 +83,13 @@ def test_attitude_error_and_moment_by_hand(planner, params):
     cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
     e_R = 0.5 * np.array([(cp + 1) * sr, (cr + 1) * sp, -sp * sr])
     gains = params.hfa
-    for phase, K_R, K_w, limit in ((1, gains.K_R_stance, gains.K_omega_stance, gains.tau_rp_max_stance),
-                                   (0, gains.K_R_flight, gains.K_omega_flight, gains.tau_rp_max_flight)):
+
+    def as_moment(phase_name, value):  # Table I's number, times the roll inertia when read per unit inertia
+        per_inertia = getattr(gains, f"gain_units_{phase_name}") == "per_inertia"
+        return value * (params.robot.inertia[0, 0] if per_inertia else 1.0)
+
+    for phase, K_R, K_w, limit in ((1, as_moment("stance", gains.K_R_stance), as_moment("stance", gains.K_omega_stance), gains.tau_rp_max_stance),
+                                   (0, as_moment("flight", gains.K_R_flight), as_moment("flight", gains.K_omega_flight), gains.tau_rp_max_flight)):
         out = planner.attitude_moment(R, omega, phase)
         np.testing.assert_allclose(out.e_R, e_R, atol=1e-15)
         np.testing.assert_allclose(out.R_des, Rz(yaw), atol=1e-15)
@@ -93,13 +99,19 @@ def test_attitude_error_and_moment_by_hand(planner, params):
         np.testing.assert_allclose(out.tau_b_des, tau_b, atol=1e-13)
         np.testing.assert_allclose(out.tau_des, R @ tau_b, atol=1e-13)
         assert out.saturated == (np.linalg.norm(tau_rp) > limit)
-    # Stance numbers: K_R = 100, K_omega = 1.
+    # Stance numbers (read as moments): K_R = 100, K_omega = 1.
     out = planner.attitude_moment(R, omega, 1)
     np.testing.assert_allclose(out.tau_b_des[:2], [-100 * e_R[0] - 0.3, -100 * e_R[1] + 0.4], atol=1e-13)
+    # Flight numbers (read per unit inertia, 0.045 kg m^2): K_R = 60 * 0.045, K_omega = 40 * 0.045.
+    out = planner.attitude_moment(R, omega, 0)
+    np.testing.assert_allclose(out.tau_b_des[:2], [-2.7 * e_R[0] - 1.8 * 0.3, -2.7 * e_R[1] + 1.8 * 0.4], atol=1e-13)
 
 
-def test_attitude_saturation_keeps_direction(planner, params):
-    # Flight, 0.6 rad roll and 0.3 rad pitch error, at rest: |K_R e_R| ~ 40 N m > 25 N m.
+def test_attitude_saturation_keeps_direction(params):
+    # Flight gains read as moments (60 N m/rad): 0.6 rad roll and 0.3 rad pitch error at rest
+    # ask |K_R e_R| ~ 40 N m > 25 N m.
+    params = with_gain_reading(params, "flight", "moment")
+    planner = HFAPlanner(params)
     R = Rz(-1.2) @ Ry(0.3) @ Rx(0.6)
     out = planner.attitude_moment(R, np.zeros(3), 0)
     assert out.saturated

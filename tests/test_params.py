@@ -50,8 +50,11 @@ def test_default_file_values_and_derived_quantities():
 def test_every_value_has_provenance(raw):
     p = hp.load()
     for name, q in p.rows():
-        assert q.source in ("paper", "assumed"), name
+        assert q.source in ("paper", "paper, interpreted", "assumed"), name
         assert q.reason.strip(), name
+    # Table I's attitude gains have no units in the paper: their reading is an interpretation.
+    for name in ("K_R_stance", "K_omega_stance", "K_R_flight", "K_omega_flight"):
+        assert p.quantities[f"hfa.{name}"].source == "paper, interpreted", name
     table_i = {"robot.mass", "robot.l0", "hfa.h_des", "hfa.delta_td", "limits.tau_max", "limits.t_max",
                "limits.T_max_ratio", "limits.rho", "limits.mu", "hfa.k_z", "hfa.b_z", "hfa.k_E"}
     assert all(p.quantities[n].source == "paper" for n in table_i)
@@ -192,7 +195,7 @@ def _per_inertia(raw: dict, phase: str) -> dict:
 
 
 def test_attitude_gains_moment_reading_is_table_one_as_written(raw):
-    p = hp.validate(raw)
+    p = hp.with_gain_reading(hp.with_gain_reading(hp.validate(raw), "flight", "moment"), "stance", "moment")
     for phase, (k_r, k_w) in {"stance": (100.0, 1.0), "flight": (60.0, 40.0)}.items():
         gains = hp.attitude_gains(p, phase)
         assert gains.reading == "moment"
@@ -203,7 +206,7 @@ def test_attitude_gains_moment_reading_is_table_one_as_written(raw):
 def test_attitude_gains_per_inertia_multiply_by_each_axis_inertia(raw):
     # Unequal roll and pitch inertia: each axis is scaled with its own moment.
     data = _with(_per_inertia(raw, "flight"), "robot.inertia_diag", [0.04, 0.05, 0.03])
-    p = hp.validate(data)
+    p = hp.with_gain_reading(hp.validate(data), "stance", "moment")
     flight, stance = hp.attitude_gains(p, "flight"), hp.attitude_gains(p, "stance")
     np.testing.assert_allclose(flight.K_R, [60 * 0.04, 60 * 0.05], rtol=1e-15)
     np.testing.assert_allclose(flight.K_omega, [40 * 0.04, 40 * 0.05], rtol=1e-15)
@@ -213,7 +216,8 @@ def test_attitude_gains_per_inertia_multiply_by_each_axis_inertia(raw):
 
 
 def test_gain_units_must_match_the_units_written(raw):
-    _rejects(_with(raw, "hfa.gain_units_flight", "per_inertia"), "hfa.K_R_flight", "'1/s^2'")
+    _rejects(_with(raw, "hfa.gain_units_flight", "moment"), "hfa.K_R_flight", "'N m/rad'")
+    _rejects(_with(raw, "hfa.gain_units_stance", "per_inertia"), "hfa.K_R_stance", "'1/s^2'")
     _rejects(_with(raw, "hfa.K_omega_stance", "1/s", key="unit"), "hfa.K_omega_stance", "'N m s/rad'")
     _rejects(_with(raw, "hfa.gain_units_stance", "per_mass"), "hfa.gain_units_stance", "must be one of")
     with pytest.raises(ValueError, match="phase"):
@@ -249,3 +253,15 @@ def test_with_values_changes_scalars_entries_and_slices_and_validates(params):
 def test_with_values_rejects_what_the_loader_would(params, values, words):
     with pytest.raises(hp.ParameterError, match=words.replace("[", r"\[")):
         hp.with_values(params, values)
+
+
+def test_with_gain_reading_keeps_the_numbers_and_changes_their_meaning(params):
+    params = hp.with_gain_reading(params, "flight", "moment")
+    flight = hp.with_gain_reading(params, "flight", "per_inertia")
+    assert flight.hfa.K_R_flight == params.hfa.K_R_flight and flight.hfa.gain_units_flight == "per_inertia"
+    assert flight.quantities["hfa.K_omega_flight"].unit == "1/s"
+    np.testing.assert_allclose(hp.attitude_gains(flight, "flight").K_omega, 40.0 * 0.045)
+    back = hp.with_gain_reading(flight, "flight", "moment")
+    assert back.hfa == params.hfa
+    with pytest.raises(ValueError, match="reading"):
+        hp.with_gain_reading(params, "flight", "per_mass")

@@ -34,7 +34,7 @@ def _params_show(args) -> int:
     lim = params.robot.limits
     print(f"\nderived: m g = {params.robot.weight:.4f} N, T_max = {lim.T_max:.4f} N, "
           f"T_base = {lim.T_base:.4f} N, foot mass = {params.robot.leg.foot_mass:.4f} kg")
-    n_paper = sum(q.source == "paper" for _, q in params.rows())
+    n_paper = sum(q.source.startswith("paper") for _, q in params.rows())
     print(f"{n_paper} values from the paper, {len(params.rows()) - n_paper} assumed")
     return 0
 

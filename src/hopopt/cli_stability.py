@@ -77,15 +77,16 @@ def _parse_v_des(values) -> tuple[float, float]:
 
 
 def _orbit(args) -> int:
+    # Arguments first: a bad one is reported before anything is imported or computed.
+    v_des = _parse_v_des(args.v_des)
+    if args.plant != "srb":
+        raise ValueError(f"the orbit analysis runs on the SRB plant only (got --plant {args.plant})")
     from hopopt.analysis.stability.hop import HopFailed
     from hopopt.analysis.stability.orbit import OrbitNotFound, analyse_orbit
     from hopopt.experiment import ControllerFactory
 
     params = load(args.config)
     factory = ControllerFactory(args.controller)
-    v_des = _parse_v_des(args.v_des)
-    if args.plant != "srb":
-        raise ValueError(f"the orbit analysis runs on the SRB plant only (got --plant {args.plant})")
     try:
         analysis = analyse_orbit(params, factory, v_des=v_des, method=args.method, progress=not args.no_progress)
     except (OrbitNotFound, HopFailed) as err:  # a result, not a bug: no traceback

@@ -6,7 +6,8 @@ frozen `Params`. Every later module takes what `load()` returns.
 
 Each TOML value is an inline table ``{value, unit, source, reason}``; the unit
 must be the one the schema expects (so a value in the wrong unit is caught),
-``source`` is ``"paper"`` or ``"assumed"``, and ``reason`` says where the paper
+``source`` is ``"paper"``, ``"paper, interpreted"`` (a paper value whose unit
+the paper leaves open, read as the reason says) or ``"assumed"``, and ``reason`` says where the paper
 states it or why it was assumed. Bad files raise `ParameterError` (a
 `ValueError`) whose message starts with the dotted field name and states the
 broken rule.
@@ -36,6 +37,8 @@ __all__ = [
     "GAIN_UNITS",
     "attitude_gains",
     "with_values",
+    "with_gain_reading",
+    "scalar_path_value",
     "load",
     "default_config_path",
     "validate",
@@ -271,7 +274,7 @@ GAIN_UNITS: dict[str, tuple[str, str]] = {
 }
 
 
-_SOURCES = ("paper", "assumed")
+_SOURCES = ("paper", "paper, interpreted", "assumed")  # interpreted: a paper value whose units the paper leaves open
 _ENTRY_KEYS = {"value", "unit", "source", "reason"}
 
 
@@ -592,6 +595,32 @@ def scalar_path_value(params: Params, path: str) -> float:
     return float(value)
 
 
+def _as_data(params: Params) -> dict[str, dict[str, dict]]:
+    """The parsed-TOML form of `params` (what `validate` takes), a fresh copy."""
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+    data: dict[str, dict[str, dict]] = {}
+    for dotted, quantity in params.quantities.items():
+        section, name = dotted.split(".", 1)
+        value = list(quantity.value) if isinstance(quantity.value, tuple) else quantity.value
+        data.setdefault(section, {})[name] = {"value": value, "unit": quantity.unit, "source": quantity.source, "reason": quantity.reason}
+    return data
+
+
+def with_gain_reading(params: Params, phase: str, reading: str) -> Params:
+    """A copy of `params` with Table I's `phase` attitude gains read as `reading` ("moment" or
+    "per_inertia"): the numbers stay as written, their units and `hfa.gain_units_<phase>` change."""
+    if phase not in ("stance", "flight"):
+        raise ValueError(f"phase must be 'stance' or 'flight' (got {phase!r})")
+    if reading not in GAIN_UNITS:
+        raise ValueError(f"reading must be one of {sorted(GAIN_UNITS)} (got {reading!r})")
+    data = _as_data(params)
+    hfa = data["hfa"]
+    hfa[f"gain_units_{phase}"]["value"] = reading
+    hfa[f"K_R_{phase}"]["unit"], hfa[f"K_omega_{phase}"]["unit"] = GAIN_UNITS[reading]
+    return validate(data, f"{params.source_path} ({phase} gains read as {reading})")
+
+
 def with_values(params: Params, values: dict[str, float]) -> Params:
     """A validated copy of `params` with scalars changed, by dotted TOML path.
 
@@ -602,13 +631,7 @@ def with_values(params: Params, values: dict[str, float]) -> Params:
     `ParameterError` naming the field and the rule. Unit and provenance are
     kept; the reason says the value was changed.
     """
-    if not isinstance(params, Params):
-        raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
-    data: dict[str, dict[str, dict]] = {}
-    for dotted, quantity in params.quantities.items():
-        section, name = dotted.split(".", 1)
-        value = list(quantity.value) if isinstance(quantity.value, tuple) else quantity.value
-        data.setdefault(section, {})[name] = {"value": value, "unit": quantity.unit, "source": quantity.source, "reason": quantity.reason}
+    data = _as_data(params)
     for path, new in values.items():
         scalar_path_value(params, path)  # checks the path
         if isinstance(new, bool) or not isinstance(new, (int, float, np.floating, np.integer)):

@@ -1,0 +1,103 @@
+"""`hopopt stability margins|map|orbit`: outputs agree with the library, and every bad input is a one-line error."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hopopt.analysis.stability.maps import MapAxis, parameter_map, parse_axis
+from hopopt.analysis.stability.margins import loop_model, margins
+from hopopt.cli import main as cli_main
+from hopopt.params import with_gain_reading
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err
+    assert err.count("\n") == 0, err
+    return err
+
+
+def test_margins_json_matches_the_library_and_the_readings_differ(tmp_path, params, capsys):
+    assert cli_main(["stability", "margins", "--out", str(tmp_path), "--json", str(tmp_path / "m.json")]) == 0
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert data == json.loads((tmp_path / "margins.json").read_text())
+    for phase in ("flight", "stance"):
+        for axis in ("roll", "pitch"):
+            row = data[phase][axis]
+            assert set(row) >= {"gain_margin_db", "phase_margin_deg", "crossover_hz", "phase_crossover_hz", "stable", "model"}
+            direct = margins(loop_model(params, phase, axis, sensing="realistic"))
+            assert row["phase_margin_deg"] == pytest.approx(direct.phase_margin_deg, abs=1e-9)
+            poles = np.array([complex(*p) for p in row["closed_loop_poles"]])
+            assert row["stable"] == bool(np.all(np.abs(poles) < 1.0))
+    for ext in ("png", "pdf"):
+        assert any(p.suffix == f".{ext}" for p in tmp_path.iterdir())
+    # The reading decides flight stability: read as N m/rad, Table I's flight loop has no phase margin.
+    moment = margins(loop_model(with_gain_reading(params, "flight", "moment"), "flight", "roll", sensing="realistic"))
+    per_inertia = margins(loop_model(with_gain_reading(params, "flight", "per_inertia"), "flight", "roll", sensing="realistic"))
+    assert not moment.stable and moment.phase_margin_deg < 0
+    assert per_inertia.stable and per_inertia.phase_margin_deg > 30
+
+
+def test_phase_margin_map_points_are_the_loops_of_their_parameters(tmp_path, params):
+    x = parse_axis("hfa.K_omega_flight=5:60:4", params)
+    result = parameter_map(params, x, quantity="phase_margin", phase="flight", workers=1)
+    assert result.x.unit == "1/s" and result.paper_point == (40.0,)
+    for value, pm, boundary in zip(x.values, result.values[0], result.boundary[0]):
+        from hopopt.params import with_values
+
+        direct = margins(loop_model(with_values(params, {"hfa.K_omega_flight": float(value)}), "flight", "roll"))
+        assert pm == pytest.approx(direct.phase_margin_deg, abs=1e-9)
+        assert (boundary < 0) == direct.stable  # dominant |z| - 1 < 0 exactly when the loop is stable
+    # Two processes give the same grid as one.
+    pooled = parameter_map(params, x, quantity="phase_margin", phase="flight", workers=2)
+    np.testing.assert_array_equal(pooled.values, result.values)
+
+
+def test_map_cli_writes_figure_and_json(tmp_path, capsys):
+    argv = ["stability", "map", "--x", "hfa.K_R_flight=20:100:3", "--y", "robot.inertia_diag[0:2]=0.03:0.06:2",
+            "--out", str(tmp_path), "--workers", "1", "--no-progress"]  # fmt: skip
+    assert cli_main(argv) == 0
+    data = json.loads((tmp_path / "map_phase_margin.json").read_text())
+    assert np.array(data["values"]).shape == (2, 3)
+    assert data["y"]["path"] == "robot.inertia_diag[0:2]" and data["y"]["unit"] == "kg m^2"
+    assert (tmp_path / "map_phase_margin.png").is_file() and (tmp_path / "map_phase_margin.pdf").is_file()
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["map", "--x", "hfa.not_a_gain=1:2:3"], "hfa.not_a_gain: no such parameter"),
+        (["map", "--x", "robot.inertia_diag=0.01:0.1:3"], "is a vector of 3"),
+        (["map", "--x", "hfa.gain_units_flight=1:2:3"], "is not a numeric parameter"),
+        (["map", "--x", "hfa.K_R_flight=1:100:1"], "N must be at least 2"),
+        (["map", "--x", "hfa.K_R_flight=100:1:3"], "LO must be below HI"),
+        (["map", "--x", "hfa.K_R_flight=a:b:3"], "must be numbers"),
+        (["map", "--x", "hfa.K_R_flight"], "PATH=LO:HI:N"),
+        (["map", "--x", "hfa.k_z=-10:10:3"], "grid point (hfa.k_z = -10): hfa.k_z: must be positive"),
+        (["orbit", "--plant", "multibody"], "SRB plant only"),
+        (["orbit", "--v-des", "fast", "0"], "--v-des takes two numbers"),
+        (["orbit", "--v-des", "nan", "0"], "--v-des must be finite"),
+    ],
+)
+def test_bad_input_is_one_line_error(tmp_path, capsys, argv, words):
+    assert cli_main(["stability", *argv, "--out", str(tmp_path)]) != 0
+    assert words in _error_line(capsys)
+
+
+def test_unknown_controller_is_rejected_by_the_parser(tmp_path, capsys):
+    with pytest.raises(SystemExit) as done:
+        cli_main(["stability", "orbit", "--controller", "nmpc-full", "--out", str(tmp_path)])
+    assert done.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_map_axis_rejects_what_parse_axis_would(params):
+    with pytest.raises(TypeError):
+        parameter_map(params, "hfa.k_z=1:2:3")
+    with pytest.raises(ValueError, match="quantity"):
+        parameter_map(params, MapAxis("hfa.k_z", 1.0, 2.0, 2), quantity="gain")
+    with pytest.raises(ValueError, match="controller_factory"):
+        parameter_map(params, MapAxis("hfa.k_v", 0.1, 0.2, 2), quantity="spectral_radius")
