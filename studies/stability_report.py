@@ -50,7 +50,8 @@ def _fmt(x, digits=2) -> str:
 
 
 def _margin_section(params, out: Path) -> tuple[list[str], dict]:
-    from hopopt.analysis.stability.margins import all_margins, save_margin_figures, vertical_loop
+    from hopopt.analysis.stability.margins import all_margins, save_margin_figures
+    from hopopt.analysis.stability.vertical import vertical_loop
 
     lines = ["## Attitude-loop margins under both readings of Table I", "",
              "| reading (both phases) | phase | axis | K_R (N m/rad) | K_omega (N m s/rad) | GM (dB) | PM (deg) | crossover (Hz) | "

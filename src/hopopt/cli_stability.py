@@ -34,7 +34,8 @@ def _write_json(args, out: Path, name: str, payload) -> list[Path]:
 
 def _margins(args) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
-    from hopopt.analysis.stability.margins import all_margins, save_margin_figures, vertical_loop
+    from hopopt.analysis.stability.margins import all_margins, save_margin_figures
+    from hopopt.analysis.stability.vertical import vertical_loop
 
     params = load(args.config)
     phases = ("flight", "stance") if args.phase == "both" else (args.phase,)
