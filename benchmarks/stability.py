@@ -25,7 +25,7 @@ import statistics  # noqa: E402
 import time  # noqa: E402
 
 from hopopt.analysis.stability.maps import parameter_map, parse_axis  # noqa: E402
-from hopopt.analysis.stability.orbit import analyse_orbit  # noqa: E402
+from hopopt.analysis.stability.floquet import analyse_orbit  # noqa: E402
 from hopopt.experiment import ControllerFactory  # noqa: E402
 from hopopt.fileio import write_json_atomically  # noqa: E402
 from hopopt.params import load  # noqa: E402

@@ -80,7 +80,8 @@ def _margin_section(params, out: Path) -> tuple[list[str], dict]:
 
 def _orbit_section(params, plan, progress: bool) -> tuple[list[str], dict]:
     from hopopt.analysis.stability.hop import HopFailed
-    from hopopt.analysis.stability.orbit import OrbitNotFound, analyse_orbit
+    from hopopt.analysis.stability.floquet import analyse_orbit
+    from hopopt.analysis.stability.orbit import OrbitNotFound
     from hopopt.experiment import ControllerFactory
 
     cases = [(c, (0.0, 0.0)) for c in plan["controllers"]]
@@ -93,16 +94,17 @@ def _orbit_section(params, plan, progress: bool) -> tuple[list[str], dict]:
     for name, v_des in cases:
         key = f"{name}_{v_des[0]:g}_{v_des[1]:g}"
         try:
-            result = analyse_orbit(params, ControllerFactory(name), v_des=v_des, method="fd", progress=progress).to_json()
+            say = (lambda message: print(message, flush=True)) if progress else None
+            result = analyse_orbit(params, ControllerFactory(name), v_des=v_des, method="fd", progress=say,
+                                   workers=os.cpu_count() or 1).to_json()
         except (OrbitNotFound, HopFailed) as err:
             record[key] = {"error": str(err)}
             lines.append(f"| {name} | {v_des} | no orbit found: {err} | | | | | | |")
             continue
         record[key] = result
         mults = sorted((complex(*m) for m in result["multipliers"]), key=abs, reverse=True)[:3]
-        check = result.get("decay_check") or {}
-        measured = check.get("measured")
-        measured = sum(measured) / len(measured) if isinstance(measured, list) and measured else measured
+        check = result["decay_check"]
+        measured = sum(check["measured"]) / len(check["measured"])
         lines.append(f"| {name} | ({v_des[0]:g}, {v_des[1]:g}) | {result['period_s']:.4f} | {result['apex_height_m']:.4f} | "
                      f"{result['spectral_radius']:.4f} | {_fmt(result['hops_to_decay_10x'], 1)} | {result['newton_residual']:.1e} | "
                      f"{_fmt(measured, 4)} / {_fmt(check.get('predicted'), 4)} | "

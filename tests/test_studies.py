@@ -47,3 +47,24 @@ def test_compare_hfa_mpc_reduced(tmp_path):
     for rows in results.values():
         assert [r["controller"] for r in rows] == ["hfa", "mpc", "nmpc"]
     assert report.count("| hfa |") == 4
+
+
+def test_stability_report_reduced(tmp_path):
+    _run_study("stability_report.py", ["--out", str(tmp_path), "--reduced", "--no-progress", "--workers", "2"])
+    report = (tmp_path / "report.md").read_text()
+    results = json.loads((tmp_path / "report.json").read_text())
+    margins = results["margins"]
+    # Table I's flight gains: no phase margin read as N m/rad, a stable loop read per unit inertia.
+    assert margins["moment"]["flight"]["roll"]["stable"] is False and margins["moment"]["flight"]["roll"]["phase_margin_deg"] < 0
+    assert margins["per_inertia"]["flight"]["roll"]["stable"] is True and margins["per_inertia"]["flight"]["roll"]["phase_margin_deg"] > 30
+    orbit = results["orbits"]["hfa_0_0"]
+    moduli = [abs(complex(*m)) for m in orbit["multipliers"]]
+    assert orbit["spectral_radius"] == max(moduli) and orbit["newton_residual"] < 1e-8
+    assert orbit["decay_check"]["rel_error"] < 0.05
+    maps = results["maps"]
+    assert len(maps["map_flight_gains"]["values"]) == 3 and maps["map_flight_gains"]["paper_point"] == [60.0, 40.0]
+    raibert = maps["map_raibert"]
+    assert raibert["status"] == [["ok", "ok"]] and raibert["quantity"] == "spectral_radius"
+    for stem in ("map_flight_gains", "map_inertia_lag", "map_raibert", "margins_moment_bode", "margins_per_inertia_nyquist"):
+        assert (tmp_path / f"{stem}.png").is_file() and (tmp_path / f"{stem}.pdf").is_file()
+    assert "| hfa | (0, 0) |" in report and "Reduced run" in report

@@ -67,6 +67,13 @@ def _margins(args) -> int:
     return 0
 
 
+def _progress_printer(args):
+    """One line per Newton / Jacobian step on stderr (the orbit takes seconds to minutes), or None."""
+    if args.no_progress:
+        return None
+    return lambda message: print(message, file=sys.stderr, flush=True)
+
+
 def _parse_v_des(values) -> tuple[float, float]:
     try:
         vx, vy = (float(v) for v in values)
@@ -83,13 +90,15 @@ def _orbit(args) -> int:
     if args.plant != "srb":
         raise ValueError(f"the orbit analysis runs on the SRB plant only (got --plant {args.plant})")
     from hopopt.analysis.stability.hop import HopFailed
-    from hopopt.analysis.stability.orbit import OrbitNotFound, analyse_orbit
+    from hopopt.analysis.stability.floquet import analyse_orbit
+    from hopopt.analysis.stability.orbit import OrbitNotFound
     from hopopt.experiment import ControllerFactory
 
     params = load(args.config)
     factory = ControllerFactory(args.controller)
     try:
-        analysis = analyse_orbit(params, factory, v_des=v_des, method=args.method, progress=not args.no_progress)
+        analysis = analyse_orbit(params, factory, v_des=v_des, method=args.method, progress=_progress_printer(args),
+                                 workers=args.workers or os.cpu_count() or 1)
     except (OrbitNotFound, HopFailed) as err:  # a result, not a bug: no traceback
         print(f"error: no orbit found for {args.controller} at v_des = ({v_des[0]:g}, {v_des[1]:g}) m/s: {err}", file=sys.stderr)
         return 2
@@ -98,11 +107,17 @@ def _orbit(args) -> int:
     out = Path(args.out)
     print(f"orbit of {args.controller} at v_des = ({v_des[0]:g}, {v_des[1]:g}) m/s: period {payload['period_s']:.4f} s, "
           f"apex {payload['apex_height_m']:.4f} m, Newton residual {payload['newton_residual']:.2e}")
-    print(f"spectral radius {payload['spectral_radius']:.4f} ({payload['method']}); "
-          f"a perturbation decays 10x in {payload['hops_to_decay_10x']:.3g} hops")
-    for (re, im), label in zip(payload["multipliers"], payload.get("eigenvectors", [])):
-        text = label if isinstance(label, str) else label.get("label", "")
-        print(f"  {complex(re, im):.4f}  |{abs(complex(re, im)):.4f}|  {text}")
+    hops = payload["hops_to_decay_10x"]
+    decay = "never decays (spectral radius >= 1)" if hops is None else f"a perturbation decays 10x in {hops:.3g} hops"
+    print(f"spectral radius {payload['spectral_radius']:.4f} ({payload['method']} Jacobian); {decay}")
+    for vector in payload["eigenvectors"]:
+        m = complex(*vector["multiplier"])
+        if vector["modulus"] >= 1e-3:  # the rest are the fast modes (rotor lag, joints), printed in the JSON
+            print(f"  {m.real:+.4f}{m.imag:+.4f}j  |{vector['modulus']:.4f}|  {vector['label']}")
+    check = payload["decay_check"]
+    print(f"decay check: {check['hops']} hops along the dominant eigenvector shrink/grow by "
+          f"{', '.join(f'{r:.4f}' for r in check['measured'])} per hop against {check['predicted']:.4f} predicted "
+          f"(relative error {check['rel_error']:.1e})")
     paths = _write_json(args, out, "orbit", payload)
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
@@ -161,6 +176,7 @@ def add_parser(sub) -> None:
     o.add_argument("--plant", default="srb", help="the orbit runs on the SRB plant (ideal sensing)")
     o.add_argument("--v-des", nargs=2, default=(0.0, 0.0), metavar=("VX", "VY"), help="commanded velocity, m/s, heading frame")
     o.add_argument("--method", default="fd", choices=("fd", "analytic", "both"))
+    o.add_argument("--workers", type=int, default=None, help="local processes for the finite differences (default: all cores)")
     common(o, "stability")
     o.set_defaults(func=_orbit)
 

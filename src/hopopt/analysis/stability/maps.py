@@ -134,14 +134,15 @@ class MapResult:
 # --------------------------------------------------------------------------- #
 
 
-def _margin_point(params: Params, phase: str, axis: str, sensing: str) -> tuple[float, float, str]:
+def _margin_point(params: Params, phase: str, axis: str, sensing: str) -> tuple[float, float, str, float]:
     from hopopt.analysis.stability.margins import loop_model, margins
 
     result = margins(loop_model(params, phase, axis, sensing=sensing))
-    return float(result.phase_margin_deg), float(abs(result.dominant_pole)) - 1.0, "ok"
+    return float(result.phase_margin_deg), float(abs(result.dominant_pole)) - 1.0, "ok", math.nan
 
 
-def _orbit_point(params: Params, controller_factory: Callable, v_des: tuple[float, float]) -> tuple[float, float, str]:
+def _orbit_point(params: Params, controller_factory: Callable, v_des: tuple[float, float]) -> tuple[float, float, str, float]:
+    """(rho, rho - 1, status, rho of the modes that are not mostly vertical) of the orbit at one grid point."""
     from hopopt.analysis.stability.floquet import floquet
     from hopopt.analysis.stability.hop import HopFailed
     from hopopt.analysis.stability.orbit import OrbitNotFound, ReturnMap, find_orbit, jacobian_fd
@@ -150,10 +151,15 @@ def _orbit_point(params: Params, controller_factory: Callable, v_des: tuple[floa
         return_map = ReturnMap(params, controller_factory, v_des=v_des)
         orbit = find_orbit(return_map)
         J = jacobian_fd(return_map, orbit.fixed_point)
-        rho = float(floquet(J.matrix, return_map.coordinates).spectral_radius)
+        result = floquet(J.matrix, return_map.coordinates)
     except (OrbitNotFound, HopFailed) as err:
-        return math.nan, math.nan, f"no orbit found: {err}"
-    return rho, rho - 1.0, "ok"
+        return math.nan, math.nan, f"no orbit found: {err}", math.nan
+    rho = float(result.spectral_radius)
+    # The vertical mode (apex height and the leg rates) flips at 500 Hz whatever the Raibert gains;
+    # the largest multiplier of the other modes is what the foot placement decides.
+    z = list(return_map.coordinates).index("z")
+    others = [abs(m) for m, v in zip(result.multipliers, result.eigenvectors.T) if abs(v[z]) < 0.5]
+    return rho, rho - 1.0, "ok", float(max(others)) if others else math.nan
 
 
 def _evaluate(index: tuple[int, int], params: Params, evaluate: Callable) -> tuple[tuple[int, int], tuple[float, float, str]]:
@@ -223,13 +229,14 @@ def parameter_map(
     values_grid = np.full(shape, np.nan)
     boundary = np.full(shape, np.nan)
     status = np.full(shape, "", dtype=object)
+    secondary = np.full(shape, np.nan)
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     if workers < 1:
         raise ValueError(f"workers must be a positive integer (got {workers})")
     bar = _progress_bar(len(points), quantity) if progress else None
 
     def record(index, outcome):
-        values_grid[index], boundary[index], status[index] = outcome
+        values_grid[index], boundary[index], status[index], secondary[index] = outcome
         if bar is not None:
             bar.update(1)
 
@@ -253,7 +260,10 @@ def parameter_map(
         axis_name=axis if quantity == "phase_margin" else None,
         x=x, y=y, values=values_grid, boundary=boundary, status=status.astype(str), paper_point=paper,
         controller=controller_name,
-        extra={"sensing": sensing} if quantity == "phase_margin" else {"v_des": [float(v) for v in v_des]},
+        extra={"sensing": sensing} if quantity == "phase_margin" else {
+            "v_des": [float(v) for v in v_des],
+            "non_vertical_spectral_radius": [[None if not math.isfinite(v) else float(v) for v in row] for row in secondary],
+        },
     )  # fmt: skip
 
 
