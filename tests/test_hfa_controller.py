@@ -97,7 +97,6 @@ def test_random_states_respect_bounds_and_paper_math(controller, params, case):
     else:
         expected = Phase.FLIGHT if l >= params.robot.l0 else Phase.STANCE
     assert d["phase"] == expected
-    np.testing.assert_allclose(d["tau_res"], d["tau_des"] - d["tau_leg_alloc"], atol=1e-12)
     planner = controller.planner
     attitude = planner.attitude_moment(estimate.R, estimate.omega, int(expected))
     np.testing.assert_allclose(d["tau_des"], attitude.tau_des, atol=1e-12)
@@ -112,9 +111,15 @@ def test_random_states_respect_bounds_and_paper_math(controller, params, case):
         # Same allocation as the standalone QP on a fresh solver.
         reference = stance_leg_force(f_cz_des, attitude.tau_des, leg_state.r_c, R, leg_state.J, params)
         np.testing.assert_allclose(d["f_c_cmd"], reference.f_c, atol=1e-5 * max(1.0, reference.f_c[2] / 100))
+        np.testing.assert_allclose(d["tau_res"], d["tau_des"] - d["tau_leg_alloc"], atol=1e-12)  # eq:tau_residual
     else:
         np.testing.assert_array_equal(d["f_c_cmd"], 0.0)
-        np.testing.assert_array_equal(d["tau_res"], d["tau_des"])
+        # tau_des plus the moment that cancels the hip torques' reaction on the trunk, hip axes
+        # written from the chain azimuths (tangential to the hip circle).
+        azimuths = np.asarray(params.robot.leg.chain_azimuths)
+        hip_axes = np.stack([-np.sin(azimuths), np.cos(azimuths), np.zeros(3)], axis=1)
+        feedforward = params.hfa.swing_reaction_feedforward * R @ (hip_axes.T @ out.tau_m)
+        np.testing.assert_allclose(d["tau_res"], d["tau_des"] + feedforward, atol=1e-12)
         target = planner.foot_target(estimate.v[:2], command.v_xy_des, R)
         np.testing.assert_allclose(d["p_foot_des"], target.p_foot_des, atol=1e-15)
         pd = params.hfa.joint_kp_flight * (target.q_des - estimate.q) - params.hfa.joint_kd_flight * estimate.qd
@@ -278,6 +283,7 @@ def test_functions_cover_the_step_and_generate_c(params, controller, tmp_path):
         "hfa_attitude_moment",
         "hfa_foot_target",
         "hfa_flight_joint_pd",
+        "hfa_flight_residual",
         "hfa_stance_qp_data",
         "hfa_stance_force_output",
         "hfa_propeller_qp_data",

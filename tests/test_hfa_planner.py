@@ -258,7 +258,8 @@ def test_leg_state_matches_leg_model(planner):
 
 
 def test_functions_are_named_sx(planner):
-    expected = {"hfa_leg_state", "hfa_vertical_force", "hfa_attitude_moment", "hfa_foot_target", "hfa_flight_joint_pd"}
+    expected = {"hfa_leg_state", "hfa_vertical_force", "hfa_attitude_moment", "hfa_foot_target", "hfa_flight_joint_pd",
+                "hfa_flight_residual"}
     assert set(planner.functions) == expected
     for name, fn in planner.functions.items():
         assert fn.name() == name and fn.is_a("SXFunction")

@@ -181,6 +181,7 @@ class HFAGains:
     joint_kp_flight: float  # N m/rad
     joint_kd_flight: float  # N m s/rad
     residual_regularization: float  # m^2, weighs ||delta_t||^2 against the moment error
+    swing_reaction_feedforward: float  # -, fraction of the hip motors' reaction on the trunk the rotors cancel in flight
     gain_units_stance: str  # "moment" or "per_inertia": how Table I's stance attitude gains are read (`attitude_gains`)
     gain_units_flight: str  # the same for the flight attitude gains
 
@@ -261,6 +262,7 @@ _SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "joint_kp_flight": ("float", "N m/rad", "positive"),
         "joint_kd_flight": ("float", "N m s/rad", "nonnegative"),
         "residual_regularization": ("float", "m^2", "positive"),
+        "swing_reaction_feedforward": ("float", "-", "nonnegative"),
         "gain_units_stance": (("choice", ("moment", "per_inertia")), "-", "any"),
         "gain_units_flight": (("choice", ("moment", "per_inertia")), "-", "any"),
     },

@@ -58,6 +58,7 @@ FUNCTION_NAMES: tuple[str, ...] = (
     "hfa_attitude_moment",
     "hfa_foot_target",
     "hfa_flight_joint_pd",
+    "hfa_flight_residual",
     "hfa_stance_qp_data",
     "hfa_stance_force_output",
     "hfa_propeller_qp_data",

@@ -10,7 +10,10 @@ One `step()` per 2 ms tick (500 Hz):
    `eq:stance_force_qp`, hip torques `eq:leg_mapping`, residual
    `eq:tau_residual`, propeller QP `eq:prop_residual_lsq`;
    flight: f_c = 0, Raibert target `eq:s2s_raibert` -> IK -> joint PD, and the
-   rotors track (tau_des)_rp around T_base (tau_res = tau_des).
+   rotors track (tau_res)_rp around T_base, tau_res = tau_des plus the moment
+   that cancels the hip torques' reaction on the trunk (`hfa.planner`, "Swing
+   reaction"; a departure, `hfa.swing_reaction_feedforward = 0` restores
+   tau_res = tau_des).
 
 Every number the step computes comes from the named CasADi Functions listed by
 `functions` (evaluated on preallocated buffers), and the two QPs are the
@@ -40,8 +43,9 @@ time it was entered); `hfa_attitude_moment(R, omega, roll_pitch_des, phase)`;
 in stance `hfa_vertical_force(p_z, v_z, h_des)`, `hfa_stance_qp_data(...)`,
 the stance QP only if `solve_needed` (y = 0 if not run or failed),
 `hfa_stance_force_output(y, f_cz_cmd, ...)`; in flight
-`hfa_foot_target(v_xy, v_xy_des, R)` and `hfa_flight_joint_pd(q_des, q, qd)`
-with tau_res = tau_des; then `hfa_propeller_qp_data(tau_res, R)`, the
+`hfa_foot_target(v_xy, v_xy_des, R)`, `hfa_flight_joint_pd(q_des, q, qd)` and
+`hfa_flight_residual(tau_des, tau_m, R)` (tau_des plus the hip torques'
+reaction); then `hfa_propeller_qp_data(tau_res, R)`, the
 propeller QP (dt = 0 if failed) and `hfa_propeller_output(dt, R)`. QPs:
 ProxSuite dense, n = 2 / 3 variables, N + 3 / 4 inequality rows, eps_abs
 1e-9, eps_rel 0, warm start from the previous result (ProxSuite's own
@@ -186,6 +190,7 @@ class HFAController:
         self._attitude = self.planner.buffered("hfa_attitude_moment")
         self._foot = self.planner.buffered("hfa_foot_target")
         self._joint_pd = self.planner.buffered("hfa_flight_joint_pd")
+        self._flight_residual = self.planner.buffered("hfa_flight_residual")
 
         self._p_foot_nominal = np.array([0.0, 0.0, -params.robot.l0])
         self._q_nominal = self.planner.leg.ik(self._p_foot_nominal)
@@ -289,7 +294,7 @@ class HFAController:
             torque_active = bool(np.max(np.abs(tau_m)) >= self.params.robot.limits.tau_max)
             f_c = self._zeros.copy()
             tau_leg_alloc = self._zeros.copy()
-            tau_res = tau_des.copy()
+            tau_res = self._flight_residual(tau_des, tau_m, R)[0].copy()
 
         if self.propellers_enabled:
             rotor = self.propeller_allocator.solve_unchecked(tau_res, R)

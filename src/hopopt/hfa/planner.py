@@ -48,6 +48,17 @@ Choices the paper leaves open, made here (each repeated where it is coded):
   vertical foot `(0, 0, -l0)` is reachable for every valid parameter set).
   This is a closed-form, branch-free SX expression, so the onboard code
   shrinks exactly the same way and never meets a `WorkspaceError`.
+* **Swing reaction (departure from the text).** In flight the paper's rotors
+  track tau_des alone. Here they also cancel the reaction of the commanded hip
+  torques on the trunk: tau_res = tau_des + c R sum_i tau_m,i a_i (a_i the
+  hip axes in B, c = `hfa.swing_reaction_feedforward`, 1 by default, 0 for the
+  paper's law). The 0.35 kg leg carries about two thirds of the roll/pitch
+  inertia; swinging it to the Raibert target tilted the multibody trunk by
+  2.5 deg per 7 cm of foot travel within 50 ms, which the SRB design model
+  does not see (its leg is massless). With the flight gains read per unit
+  inertia, the multibody plant fell indoors on 4 of 4 seeds without the
+  feedforward and on 1 of 6 with it. Hip joint forces and the rotor lag are
+  not compensated.
 * **Flight joint PD.** `tau_m = clip(Kp (q_des - q) - Kd q_dot, +-tau_max)`,
   gains `params.hfa.joint_kp_flight` and `joint_kd_flight` (12 N m/rad,
   0.54 N m s/rad by default: about 12 Hz on the 0.002 kg m^2 reflected hip
@@ -69,7 +80,7 @@ import numpy as np
 
 from hopopt.checks import finite_matrix, finite_vector
 from hopopt.models._casadi import BufferedFunction
-from hopopt.models.leg3rsr import Leg3RSR
+from hopopt.models.leg3rsr import Leg3RSR, chain_frames
 from hopopt.models.so3 import attitude_error_sx, rpy_to_R_sx
 from hopopt.params import Params, attitude_gains
 
@@ -254,6 +265,7 @@ class HFAPlanner:
       (phase 1 stance gains, 0 flight gains of Table I)
     * `hfa_foot_target(v_xy, v_xy_des, R) -> r_td_xy, r_td_xy_clipped, p_foot_des_paper, p_foot_des, shrink, q_des, reach_margin`
     * `hfa_flight_joint_pd(q_des, q, qd) -> tau_m`
+    * `hfa_flight_residual(tau_des, tau_m, R) -> tau_res` (world frame, N m; see "Swing reaction")
 
     The instance owns one `BufferedFunction` workspace per Function
     (`buffered(name)`), used by its numpy calls and by the controller that
@@ -371,7 +383,22 @@ class HFAPlanner:
             ["tau_m"],
             _FUNCTION_OPTIONS,
         )
-        return {f.name(): f for f in (leg_state, vertical, attitude, foot, joint_pd)}
+        # Flight residual for the rotors: tau_des plus the moment that cancels the hip motors'
+        # reaction on the trunk (the motors push the upper links with +tau_i a_i, the trunk with
+        # -tau_i a_i); `hfa.swing_reaction_feedforward` scales it (0: the paper's tau_res = tau_des).
+        tau_m = ca.SX.sym("tau_m", 3)
+        tau_des = ca.SX.sym("tau_des", 3)
+        hip_axes = ca.DM(np.asarray(chain_frames(robot.leg).axes))  # (3, 3), row i = a_i in B
+        reaction_b = hip_axes.T @ tau_m
+        flight_residual = ca.Function(
+            "hfa_flight_residual",
+            [tau_des, tau_m, R],
+            [tau_des + gains.swing_reaction_feedforward * (R @ reaction_b)],
+            ["tau_des", "tau_m", "R"],
+            ["tau_res"],
+            _FUNCTION_OPTIONS,
+        )
+        return {f.name(): f for f in (leg_state, vertical, attitude, foot, joint_pd, flight_residual)}
 
     # ------------------------------------------------------------------ #
     # numpy calls

@@ -488,6 +488,7 @@ const Generated kFunctions[] = {
     {"hfa_attitude_moment", hfa_attitude_moment, hfa_attitude_moment_work},
     {"hfa_foot_target", hfa_foot_target, hfa_foot_target_work},
     {"hfa_flight_joint_pd", hfa_flight_joint_pd, hfa_flight_joint_pd_work},
+    {"hfa_flight_residual", hfa_flight_residual, hfa_flight_residual_work},
     {"hfa_stance_qp_data", hfa_stance_qp_data, hfa_stance_qp_data_work},
     {"hfa_stance_force_output", hfa_stance_force_output, hfa_stance_force_output_work},
     {"hfa_propeller_qp_data", hfa_propeller_qp_data, hfa_propeller_qp_data_work},
@@ -764,7 +765,7 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
     tau_leg_alloc = ws->tau_leg_alloc;
     tau_res = ws->tau_res;
   } else {
-    // 4b. flight: Raibert target -> IK -> joint PD; rotors take tau_des
+    // 4b. flight: Raibert target -> IK -> joint PD; rotors take tau_des and the swing reaction
     ws->call(hfa_foot_target, {&in->v[0], in->v_xy_des, ws->R_cm},
              {ws->r_td_xy, ws->r_td_xy_clipped, ws->p_foot_des_paper, ws->foot_p_des, &ws->shrink, ws->foot_q_des,
               &ws->reach_margin});
@@ -777,7 +778,9 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
     tau_m = ws->tau_m;
     f_c = ws->zeros;
     tau_leg_alloc = ws->zeros;
-    tau_res = ws->tau_des;
+    // tau_des plus the moment that cancels the hip torques' reaction on the trunk.
+    ws->call(hfa_flight_residual, {ws->tau_des, ws->tau_m, ws->R_cm}, {ws->tau_res});
+    tau_res = ws->tau_res;
   }
 
   // 5. propeller residual QP
@@ -872,7 +875,8 @@ bool generated_code_matches() {
          dense_shape(hfa_propeller_qp_data_sparsity_out(2), kPropNIn, kPropN) &&
          dense_shape(hfa_leg_state_sparsity_out(1), 3, 3) && dense_shape(hfa_foot_target_sparsity_out(5), 3, 1) &&
          hfa_leg_state_n_out() == 5 && hfa_stance_qp_data_n_out() == 9 && hfa_stance_force_output_n_out() == 7 &&
-         hfa_foot_target_n_out() == 7 && hfa_propeller_output_n_out() == 5 && hfa_attitude_moment_n_out() == 5;
+         hfa_foot_target_n_out() == 7 && hfa_propeller_output_n_out() == 5 && hfa_attitude_moment_n_out() == 5 &&
+         hfa_flight_residual_n_out() == 1;
 }
 
 }  // namespace
