@@ -44,7 +44,8 @@ only with them):
   from `loop.initial_ground_height`), so for them the reset does change the
   closed loop (the first solve of the hop is cold); moreover their late-solve
   fallback depends on the wall clock, which makes their hop non-deterministic
-  under load.
+  under load unless the deadline is off (`hopopt.experiment.ControllerFactory`,
+  which the CLI and the studies use, turns it off).
 
 End of the hop: the first time after at least one plant touchdown that the
 vertical CoM velocity crosses 0 from + to - in flight. The crossing is
