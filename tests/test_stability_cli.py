@@ -101,3 +101,19 @@ def test_map_axis_rejects_what_parse_axis_would(params):
         parameter_map(params, MapAxis("hfa.k_z", 1.0, 2.0, 2), quantity="gain")
     with pytest.raises(ValueError, match="controller_factory"):
         parameter_map(params, MapAxis("hfa.k_v", 0.1, 0.2, 2), quantity="spectral_radius")
+
+
+def test_orbit_that_newton_cannot_find_exits_non_zero_without_traceback(tmp_path, capsys):
+    """A vertical law too weak to leave the ground: no apex follows the first stance."""
+    from hopopt.params import default_config_path
+
+    text = default_config_path().read_text()
+    weak = text.replace("k_z = { value = 1100.0", "k_z = { value = 1.0").replace("k_E = { value = 12.0", "k_E = { value = 0.0")
+    assert weak != text
+    config = tmp_path / "weak.toml"
+    config.write_text(weak)
+    code = cli_main(["stability", "orbit", "--config", str(config), "--out", str(tmp_path / "out"), "--no-progress", "--workers", "1"])
+    assert code == 2
+    line = _error_line(capsys)
+    assert "no orbit found" in line and "last residual" in line
+    assert not (tmp_path / "out" / "orbit.json").exists()  # nothing half-written
