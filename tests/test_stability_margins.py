@@ -154,7 +154,10 @@ def _small_flight_gains(params, K_R, K_omega):
     """params with the flight gains giving K_R (N m/rad), K_omega (N m s/rad), whatever the reading."""
     gains = params_module.attitude_gains(params, "flight")
     scale = gains.K_R[0] / params.hfa.K_R_flight  # 1 ("moment") or the roll inertia ("per_inertia")
-    changed = params_module.with_values(params, {"hfa.K_R_flight": K_R / scale, "hfa.K_omega_flight": K_omega / scale})
+    # The swing-reaction feedforward adds the (tiny) hip PD torques' reaction moment, a path the
+    # loop model leaves out; off here so that the trace compares the attitude loop alone.
+    changed = params_module.with_values(params, {"hfa.K_R_flight": K_R / scale, "hfa.K_omega_flight": K_omega / scale,
+                                                 "hfa.swing_reaction_feedforward": 0.0})
     assert params_module.attitude_gains(changed, "flight").K_R == pytest.approx([K_R, K_R])
     return changed
 

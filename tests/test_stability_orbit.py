@@ -255,7 +255,7 @@ def test_bad_input_is_rejected_with_clear_errors(params, return_map):
     with pytest.raises(ValueError, match="shape"):
         to_reduced(np.zeros(26))
     with pytest.raises(ValueError, match="method"):
-        analyse_orbit(params, HFA, method="analytic")
+        analyse_orbit(params, HFA, method="exact")
     with pytest.raises(TypeError, match="PoincareMap"):
         find_orbit(lambda x: x)
     with pytest.raises(ValueError, match="workers"):

@@ -8,7 +8,6 @@ machine-readable result, also written to `DIR/<name>.json`).
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys

@@ -8,7 +8,11 @@ labelled by the largest named components. `decay_check` perturbs the fixed
 point along the dominant eigenvector and runs the nonlinear map (full hops
 of the simulator) to see whether the deviation shrinks or grows per hop as
 the dominant multiplier says. `analyse_orbit` ties orbit, FD Jacobian,
-multipliers and the decay check together for one controller and command.
+multipliers and the decay check together for one controller and command,
+with the Jacobian by finite differences ("fd"), analytically ("analytic":
+`analytic.py`, for the HFA controllers; it falls back to FD on an orbit
+where it cannot be trusted and says why) or both ("both": the analytic one
+is used and compared with FD entry by entry).
 """
 
 from __future__ import annotations
@@ -21,14 +25,17 @@ from typing import Callable
 
 import numpy as np
 
+from hopopt.analysis.stability.analytic import AnalyticJacobian, UnsupportedHybridEvent, analytic_jacobian, check_analytic_support
 from hopopt.analysis.stability.hop import HopFailed
 from hopopt.analysis.stability.orbit import FDJacobian, Orbit, ReturnMap, _check_map, evaluate, find_orbit, jacobian_fd
 from hopopt.interface import Controller
 from hopopt.params import Params
 
-__all__ = ["FloquetResult", "floquet", "label_vector", "DecayCheck", "decay_check", "OrbitAnalysis", "analyse_orbit", "METHODS"]
+__all__ = ["FloquetResult", "floquet", "label_vector", "DecayCheck", "decay_check", "OrbitAnalysis", "analyse_orbit", "METHODS",
+           "compare_jacobians"]
 
-METHODS = ("fd",)  # "analytic" (saltation matrices) is being built separately
+METHODS = ("fd", "analytic", "both")
+COMPARE_THRESHOLD = 1e-3  # fd_vs_analytic_max_rel compares the entries with |J_fd| above this
 LABEL_SHARE = 0.95  # a label lists the largest components until they hold this share of |v|^2 (at most 4)
 
 
@@ -101,8 +108,8 @@ class FloquetResult:
 
 
 def floquet(J, coordinates) -> FloquetResult:
-    """Floquet multipliers and labelled eigenvectors of a return-map Jacobian J (n, n) (an `FDJacobian` or an array)."""
-    matrix = J.matrix if isinstance(J, FDJacobian) else np.asarray(J, dtype=float)
+    """Floquet multipliers and labelled eigenvectors of a return-map Jacobian J (n, n) (`FDJacobian`, `AnalyticJacobian` or an array)."""
+    matrix = J.matrix if isinstance(J, (FDJacobian, AnalyticJacobian)) else np.asarray(J, dtype=float)
     coordinates = tuple(coordinates)
     n = len(coordinates)
     if matrix.shape != (n, n):
@@ -203,6 +210,20 @@ def decay_check(return_map, orbit: Orbit, floquet_result: FloquetResult, hops: i
                       float(amplitude), int(hops))  # fmt: skip
 
 
+def compare_jacobians(analytic, fd, threshold: float = 1e-3) -> tuple[float, tuple[int, int]]:
+    """max over entries with |J_fd| > threshold of |J_an - J_fd| / |J_fd|, and the (row, column) where it occurs."""
+    A = analytic.matrix if hasattr(analytic, "matrix") else np.asarray(analytic, dtype=float)
+    B = fd.matrix if hasattr(fd, "matrix") else np.asarray(fd, dtype=float)
+    if A.shape != B.shape:
+        raise ValueError(f"the Jacobians must have the same shape (got {A.shape} and {B.shape})")
+    mask = np.abs(B) > threshold
+    if not mask.any():
+        return 0.0, (-1, -1)
+    rel = np.where(mask, np.abs(A - B) / np.where(mask, np.abs(B), 1.0), 0.0)
+    i, j = np.unravel_index(int(np.argmax(rel)), rel.shape)
+    return float(rel[i, j]), (int(i), int(j))
+
+
 # --------------------------------------------------------------------------- #
 # The whole analysis
 # --------------------------------------------------------------------------- #
@@ -217,26 +238,48 @@ def _controller_label(factory, controller) -> str:
 
 @dataclass(frozen=True)
 class OrbitAnalysis:
-    """Orbit, FD Jacobian, multipliers and decay check of one closed loop (`analyse_orbit`)."""
+    """Orbit, Jacobian(s), multipliers and decay check of one closed loop (`analyse_orbit`).
+
+    method: the Jacobian the multipliers come from ("fd" or "analytic");
+    requested_method: what was asked ("fd", "analytic", "both"); jacobian:
+    the `FDJacobian` (None when only the analytic one was computed);
+    analytic: the `AnalyticJacobian` (None for "fd" or when it failed);
+    fd_vs_analytic_max_rel / fd_vs_analytic_entry: with both, max over the
+    entries with |J_fd| > 1e-3 of |J_an - J_fd| / |J_fd| and where (row,
+    column names); analytic_fallback_reason: why the analytic Jacobian was
+    not used for an analytic or both request (None when it was).
+    """
 
     orbit: Orbit
-    jacobian: FDJacobian
+    jacobian: FDJacobian | None
     floquet: FloquetResult
     decay_check: DecayCheck
     method: str
     controller: str
     v_des: tuple[float, float]
     wall_time_s: float
+    requested_method: str = "fd"
+    analytic: AnalyticJacobian | None = None
+    fd_vs_analytic_max_rel: float | None = None
+    fd_vs_analytic_entry: tuple[str, str] | None = None
+    analytic_fallback_reason: str | None = None
 
     def to_json(self) -> dict:
-        o, f = self.orbit, self.floquet.to_json()
+        o, f, fd = self.orbit, self.floquet.to_json(), self.jacobian
         return {
             "coordinates": list(o.coordinates), "units": list(o.units), "fixed_point": o.fixed_point.tolist(),
             "period_s": o.period_s, "apex_height_m": o.apex_height_m, "stance_time_s": o.stance_time_s,
             "multipliers": f["multipliers"], "eigenvectors": f["eigenvectors"], "spectral_radius": f["spectral_radius"],
-            "hops_to_decay_10x": f["hops_to_decay_10x"], "method": self.method, "newton_residual": o.newton_residual,
-            "fd_steps": dict(zip(o.coordinates, self.jacobian.steps.tolist())), "fd_difference": self.jacobian.difference,
-            "fd_consistent": self.jacobian.consistent, "fd_switches": list(self.jacobian.switches),
+            "hops_to_decay_10x": f["hops_to_decay_10x"], "method": self.method, "requested_method": self.requested_method,
+            "newton_residual": o.newton_residual,
+            "fd_steps": dict(zip(o.coordinates, fd.steps.tolist())) if fd is not None else None,
+            "fd_difference": fd.difference if fd is not None else None,
+            "fd_consistent": fd.consistent if fd is not None else None,
+            "fd_switches": list(fd.switches) if fd is not None else None,
+            "analytic": self.analytic.to_json() if self.analytic is not None else None,
+            "fd_vs_analytic_max_rel": self.fd_vs_analytic_max_rel,
+            "fd_vs_analytic_entry": list(self.fd_vs_analytic_entry) if self.fd_vs_analytic_entry is not None else None,
+            "analytic_fallback_reason": self.analytic_fallback_reason,
             "decay_check": self.decay_check.to_json(), "controller": self.controller, "v_des": list(self.v_des),
             "wall_time_s": self.wall_time_s,
         }  # fmt: skip
@@ -246,24 +289,65 @@ def analyse_orbit(params: Params, controller_factory: Callable[[Params], Control
                   progress=None, workers: int = 1, plant: str = "srb", x0=None, decay_hops: int = 4) -> OrbitAnalysis:  # fmt: skip
     """Find the hopping orbit of a controller (factory) at v_des (2,) m/s and its multipliers; see the module docstring.
 
-    method: "fd" (central finite differences of the return map; the analytic
-    saltation-matrix method is not available here yet); progress: callable
-    taking a str per step, or None; workers: local processes for the FD
-    hops; x0: Newton's start (default: the map's initial guess).
+    method: "fd" (central finite differences of the return map, two step
+    sizes), "analytic" (`analytic.analytic_jacobian`, HFA controllers only,
+    ValueError otherwise: for Newton and the multipliers; where it cannot be
+    trusted on the orbit, FD is used and `analytic_fallback_reason` says
+    why) or "both" (as "analytic", plus FD and their comparison);
+    progress: callable taking a str per step, or None; workers: local
+    processes for the FD hops; x0: Newton's start (default: the map's
+    initial guess).
     """
     if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS} (got {method!r}; 'analytic' is not available yet)")
+        raise ValueError(f"method must be one of {METHODS} (got {method!r})")
     start = time.perf_counter()
     say = progress if callable(progress) else (lambda message: None)
     return_map = ReturnMap(params, controller_factory, v_des=v_des, plant=plant)
-    orbit = find_orbit(return_map, x0=x0, progress=progress, workers=workers)
-    say(f"orbit: fixed point found (residual {orbit.newton_residual:.2e}); FD Jacobian with two steps")
-    jacobian = jacobian_fd(return_map, orbit.fixed_point, workers=workers, check=True, center=orbit.evaluation)
-    result = floquet(jacobian, return_map.coordinates)
+    if method != "fd":
+        check_analytic_support(return_map.controller)
+    newton = None if method == "fd" else functools.partial(_newton_jacobian, workers=workers)
+    orbit = find_orbit(return_map, x0=x0, progress=progress, workers=workers, jacobian=newton)
+    analytic, fd, reason = None, None, None
+    if method != "fd":
+        say(f"orbit: fixed point found (residual {orbit.newton_residual:.2e}); analytic Jacobian")
+        analytic, reason = _analytic_at(return_map, orbit.fixed_point)
+        if reason is not None:
+            say(f"orbit: the analytic Jacobian is not used ({reason}); FD instead")
+    if method in ("fd", "both") or reason is not None:
+        say(f"orbit: FD Jacobian with two steps (residual {orbit.newton_residual:.2e})")
+        fd = jacobian_fd(return_map, orbit.fixed_point, workers=workers, check=True, center=orbit.evaluation)
+    used, used_name = (analytic, "analytic") if analytic is not None and reason is None else (fd, "fd")
+    max_rel = entry = None
+    if analytic is not None and fd is not None:
+        max_rel, (i, j) = compare_jacobians(analytic, fd, COMPARE_THRESHOLD)
+        entry = (return_map.coordinates[i], return_map.coordinates[j]) if i >= 0 else None
+    result = floquet(used, return_map.coordinates)
     say(f"orbit: spectral radius {result.spectral_radius:.4g} ({result.labels[0]}); decay check")
     try:
         check = decay_check(return_map, orbit, result, hops=decay_hops)
     except HopFailed as err:
         raise HopFailed(f"decay check: {err.reason}", err.time_s) from None
-    return OrbitAnalysis(orbit, jacobian, result, check, method, _controller_label(controller_factory, return_map.controller),
-                         (float(return_map.v_des[0]), float(return_map.v_des[1])), time.perf_counter() - start)  # fmt: skip
+    return OrbitAnalysis(orbit, fd, result, check, used_name, _controller_label(controller_factory, return_map.controller),
+                         (float(return_map.v_des[0]), float(return_map.v_des[1])), time.perf_counter() - start,
+                         requested_method=method, analytic=analytic, fd_vs_analytic_max_rel=max_rel, fd_vs_analytic_entry=entry,
+                         analytic_fallback_reason=reason)  # fmt: skip
+
+
+def _analytic_at(return_map: ReturnMap, x) -> tuple[AnalyticJacobian | None, str | None]:
+    """The analytic Jacobian at x and, when it cannot be used there, why (None if it can)."""
+    try:
+        analytic = analytic_jacobian(return_map, x)
+    except UnsupportedHybridEvent as err:
+        return None, f"not covered by the analytic derivatives: {err}"
+    if analytic.trusted:
+        return analytic, None
+    more = f" (+{len(analytic.issues) - 3} more)" if len(analytic.issues) > 3 else ""
+    return analytic, "; ".join(analytic.issues[:3]) + more
+
+
+def _newton_jacobian(return_map, x, evaluation, workers: int = 1):
+    """Newton's Jacobian for the analytic methods: the analytic one, or FD where the hop is not covered."""
+    try:
+        return analytic_jacobian(return_map, x)
+    except UnsupportedHybridEvent:
+        return jacobian_fd(return_map, x, workers=workers, check=False, center=evaluation)

@@ -110,6 +110,13 @@ class HopRecord:
     entries when the controller reports no phase); events: plant events
     ((time s, name), ...); tick_states (n_ticks, 27): the plant state at each
     tick before its actuation acts (only with `run(..., record=True)`, else None).
+    Also only with record=True (what the analytic Jacobian replays):
+    tick_actuations (n_ticks, 6): the controller's output per tick (tau_m N m,
+    thrusts N) before the actuator limits; tick_inputs (n_ticks, 6): what the
+    plant got (applied tau_m, clipped thrust commands); tick_diagnostics: the
+    controller's diagnostics dict per tick; event_records: the plant's
+    `EventRecord`s (with their mode changes and reset info); event_ticks: the
+    tick whose interval each event fired in.
     """
 
     x_end: np.ndarray
@@ -122,6 +129,11 @@ class HopRecord:
     phase_ticks: tuple
     events: tuple
     tick_states: np.ndarray | None = None
+    tick_actuations: np.ndarray | None = None
+    tick_inputs: np.ndarray | None = None
+    tick_diagnostics: tuple | None = None
+    event_records: tuple | None = None
+    event_ticks: tuple | None = None
 
 
 def flat_terrain() -> TerrainField:
@@ -227,6 +239,8 @@ class HopSimulator:
         self.estimator.reset(0.0, sample.p, sample.v, float(np.linalg.norm(plant.true_state(state).p_foot)))
         self.controller.reset(self._measure(0.0, sample))
         phases, ticks = [], [] if record else None
+        extra: list = []  # with record: (actuation (6,), applied input (6,), diagnostics) per tick
+        event_ticks: list[int] = []
         touched = False
         for k in range(self.max_ticks):
             t, t_next = k * period, (k + 1) * period
@@ -239,6 +253,8 @@ class HopSimulator:
             except ValueError as err:
                 raise HopFailed(f"controller: {err}", t) from None
             u = plant.pack_input(applied.tau_m, applied.thrust_cmd)
+            if ticks is not None:
+                extra.append((np.concatenate([actuation.tau_m, actuation.thrusts]), u[0:6].copy(), actuation.diagnostics))
             # A tick that starts rising in flight after a stance may hold the apex: keep its start to replay it.
             candidate = touched and state.mode is ContactMode.FLIGHT and state.x[5] > 0
             start = state.copy() if candidate else None
@@ -253,12 +269,13 @@ class HopSimulator:
             if reason is not None:
                 raise HopFailed(reason, t_next)
             touched = touched or any(r.name == "touchdown" for r in records[n_events:])
+            event_ticks.extend([k] * (len(records) - n_events))
             sample = plant.state_vector(state)
             if candidate and state.mode is ContactMode.FLIGHT and state.x[5] <= 0:
                 if len(records) != n_events:
                     raise HopFailed("an event in the apex tick (the apex must be in a tick of pure flight)", t_next)
                 t_apex, x_end = self._locate_apex(start, u, t, t_next)
-                return self._record(x_end, t_apex, k + 1, phases, records, ticks)
+                return self._record(x_end, t_apex, k + 1, phases, records, ticks, extra, event_ticks)
         raise HopFailed(f"no apex after a stance within {self.max_time} s", self.max_time)
 
     def _measure(self, t, sample):
@@ -280,7 +297,7 @@ class HopSimulator:
             t += h
         raise HopFailed("v_z changed sign in the tick but not in its replay (non-deterministic plant step)", t1)
 
-    def _record(self, x_end, t_apex, n_ticks, phases, records, ticks) -> HopRecord:
+    def _record(self, x_end, t_apex, n_ticks, phases, records, ticks, extra, event_ticks) -> HopRecord:
         if not np.isfinite(x_end).all():
             raise HopFailed("non-finite state at the apex", t_apex)
         touchdowns = [r.t for r in records if r.name == "touchdown"]
@@ -288,13 +305,20 @@ class HopSimulator:
         if not liftoffs:
             raise HopFailed("apex reached without a liftoff event", t_apex)
         x_end.setflags(write=False)
-        tick_states = None
+        tick_states = tick_actuations = tick_inputs = tick_diagnostics = event_records = tick_of_events = None
         if ticks is not None:
             tick_states = np.array(ticks)
-            tick_states.setflags(write=False)
+            tick_actuations = np.array([a for a, _, _ in extra])
+            tick_inputs = np.array([u for _, u, _ in extra])
+            for a in (tick_states, tick_actuations, tick_inputs):
+                a.setflags(write=False)
+            tick_diagnostics = tuple(d for _, _, d in extra)
+            event_records, tick_of_events = tuple(records), tuple(event_ticks)
         return HopRecord(
             x_end=x_end, period_s=float(t_apex), apex_height_m=float(x_end[2] - self.terrain.height(float(x_end[0]), float(x_end[1]))),
             stance_time_s=float(liftoffs[-1] - touchdowns[0]), touchdown_time_s=float(touchdowns[0]),
             liftoff_time_s=float(liftoffs[-1]), n_ticks=int(n_ticks), phase_ticks=_run_lengths(phases),
             events=tuple((float(r.t), r.name) for r in records), tick_states=tick_states,
+            tick_actuations=tick_actuations, tick_inputs=tick_inputs, tick_diagnostics=tick_diagnostics,
+            event_records=event_records, event_ticks=tick_of_events,
         )  # fmt: skip

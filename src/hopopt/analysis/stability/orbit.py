@@ -488,13 +488,14 @@ class Orbit:
     fixed_point (n,) in `coordinates` / `units`; period_s, apex_height_m,
     stance_time_s: of the hop from it (NaN when the map does not say);
     newton_residual: max-norm of P(x) - x at the fixed point (mixed units, as
-    the coordinates); iterations: Newton iterations; jacobian: the last FD
-    Jacobian Newton used (`FDJacobian`, None if x0 was already a fixed
-    point); residual_history: the residual after the plain iterations and
-    each Newton step; signature: the discrete structure of the hop (ticks
-    per controller phase); switches: coordinates along which a Jacobian of
-    the solve saw a phase switch move by a tick; n_evaluations, wall_time_s;
-    evaluation: the `MapEvaluation` at the fixed point.
+    the coordinates); iterations: Newton iterations; jacobian: the last
+    Jacobian Newton used (`FDJacobian`, or what `find_orbit`'s `jacobian`
+    returned; None if x0 was already a fixed point); residual_history: the
+    residual after the plain iterations and each Newton step; signature: the
+    discrete structure of the hop (ticks per controller phase); switches:
+    coordinates along which a Jacobian of the solve saw a phase switch move
+    by a tick; n_evaluations, wall_time_s; evaluation: the `MapEvaluation`
+    at the fixed point.
     """
 
     fixed_point: np.ndarray
@@ -584,8 +585,8 @@ def _newton_step(return_map, x, dx, ev, residual, visited: set, counter: list):
 
 
 def find_orbit(return_map, x0=None, tol: float = 1e-9, max_iter: int = 20, progress=None, pre_iterations: int = 3,
-               workers: int = 1, steps=None) -> Orbit:  # fmt: skip
-    """Fixed point of `return_map` (a `PoincareMap`) by Newton shooting with the FD Jacobian.
+               workers: int = 1, steps=None, jacobian=None) -> Orbit:  # fmt: skip
+    """Fixed point of `return_map` (a `PoincareMap`) by Newton shooting with the FD (or a given) Jacobian.
 
     x0 (n,): start (default: the map's `initial_guess()`), followed by
     `pre_iterations` plain iterations x <- P(x) (they help when the orbit
@@ -598,10 +599,15 @@ def find_orbit(return_map, x0=None, tol: float = 1e-9, max_iter: int = 20, progr
     Jacobian is reused (chord iterations) while the residual falls by 4x per
     step on one branch, refreshed otherwise. tol: max-norm of P(x) - x to
     stop at (coordinates' units). progress: callable taking a one-line str
-    per step (e.g. print), or None. Raises `OrbitNotFound` (with the last
-    residual) after `max_iter` Newton steps, when no step is accepted with a
-    fresh Jacobian, or when a hop fails before Newton starts.
+    per step (e.g. print), or None. jacobian: None (central differences) or
+    a callable (return_map, x, evaluation) -> an object with `matrix` (n, n),
+    `switches` and `n_evaluations` (e.g. the analytic Jacobian of
+    `analytic.py`), used instead of `jacobian_fd`. Raises `OrbitNotFound`
+    (with the last residual) after `max_iter` Newton steps, when no step is
+    accepted with a fresh Jacobian, or when a hop fails before Newton starts.
     """
+    if jacobian is not None and not callable(jacobian):
+        raise TypeError(f"jacobian must be None or a callable (return_map, x, evaluation) -> Jacobian (got {type(jacobian).__name__})")
     n = _check_map(return_map)
     _check_tol(tol, max_iter, pre_iterations)
     workers = _check_workers(workers)
@@ -616,7 +622,7 @@ def find_orbit(return_map, x0=None, tol: float = 1e-9, max_iter: int = 20, progr
         if len(history) > max_iter:
             raise OrbitNotFound(f"Newton did not converge in {max_iter} iterations", residual, x)
         if jac is None:
-            jac, fresh = _fresh_jacobian(return_map, x, ev, residual, steps, workers, counter), True
+            jac, fresh = _fresh_jacobian(return_map, x, ev, residual, steps, workers, counter, jacobian), True
             switches.update(jac.switches)
         used = jac
         try:
@@ -659,11 +665,15 @@ def _plain_iterations(return_map, x: np.ndarray, count: int, counter: list):
         raise OrbitNotFound(f"a hop of the initial iterations failed: {err}", math.inf, x) from None
 
 
-def _fresh_jacobian(return_map, x, ev, residual, steps, workers, counter) -> FDJacobian:
+def _fresh_jacobian(return_map, x, ev, residual, steps, workers, counter, jacobian=None):
     try:
-        jac = jacobian_fd(return_map, x, steps=steps, workers=workers, check=False, center=ev)
+        if jacobian is not None:
+            jac = jacobian(return_map, x, ev)
+        else:
+            jac = jacobian_fd(return_map, x, steps=steps, workers=workers, check=False, center=ev)
     except HopFailed as err:
-        raise OrbitNotFound(f"a finite-difference hop failed: {err}", residual, x) from None
+        kind = "finite-difference" if jacobian is None else "Jacobian"
+        raise OrbitNotFound(f"a {kind} hop failed: {err}", residual, x) from None
     counter[0] += jac.n_evaluations
     return jac
 
