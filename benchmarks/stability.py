@@ -5,8 +5,9 @@
 Measured: the in-place HFA orbit on the SRB plant (Newton shooting, the
 return-map Jacobian by finite differences, Floquet multipliers and the decay
 check: `analyse_orbit`), median of `--repeats` runs (`orbit_fd_s`); the same
-with the analytic Jacobian (`orbit_analytic_s`) where that method exists
-(null otherwise, with the reason); a `--map-size` squared phase-margin map of
+with the analytic Jacobian (`orbit_analytic_s`); the Jacobian alone at the
+fixed point both ways (`jacobian_fd_s`, central differences without the
+two-step check, and `jacobian_analytic_s`); a `--map-size` squared phase-margin map of
 the flight loop over K_R x K_omega on all local cores (`map_12x12_s`, the
 key keeps its name whatever the size, and `map_size` says it). Target: the
 analytic Jacobian at least 5x faster than finite differences. The script
@@ -57,6 +58,15 @@ def main(argv=None) -> int:
     except ValueError as err:  # the method is not available: say so instead of a number
         analytic_s, analytic_all, analytic_note = None, [], str(err)
 
+    # The Jacobians alone, at the fixed point (one process each; FD without its two-step check).
+    from hopopt.analysis.stability.analytic import analytic_jacobian
+    from hopopt.analysis.stability.orbit import ReturnMap, find_orbit, jacobian_fd
+
+    return_map = ReturnMap(params, factory)
+    x_star = find_orbit(return_map).fixed_point
+    jac_fd_s, _ = _median_time(lambda: jacobian_fd(return_map, x_star, check=False), args.repeats)
+    jac_an_s, _ = _median_time(lambda: analytic_jacobian(return_map, x_star), args.repeats)
+
     g = params.hfa
     n = args.map_size
     x = parse_axis(f"hfa.K_R_flight={g.K_R_flight / 30}:{g.K_R_flight * 2}:{n}", params)
@@ -66,6 +76,7 @@ def main(argv=None) -> int:
     map_s = time.perf_counter() - start
 
     rows = [("in-place HFA orbit, finite differences", fd_s), ("in-place HFA orbit, analytic", analytic_s),
+            ("return-map Jacobian alone, central FD (34 hops)", jac_fd_s), ("return-map Jacobian alone, analytic", jac_an_s),
             (f"{n} x {n} flight phase-margin map, {os.cpu_count()} processes", map_s)]  # fmt: skip
     print(f"{'quantity':55} {'wall time (s)':>14}")
     for name, value in rows:
@@ -76,6 +87,7 @@ def main(argv=None) -> int:
         "orbit_fd_s": fd_s, "orbit_fd_runs_s": fd_all,
         "orbit_analytic_s": analytic_s, "orbit_analytic_runs_s": analytic_all, "orbit_analytic_note": analytic_note,
         "analytic_speedup": None if analytic_s is None else fd_s / analytic_s,
+        "jacobian_fd_s": jac_fd_s, "jacobian_analytic_s": jac_an_s, "jacobian_speedup": jac_fd_s / jac_an_s,
         "map_12x12_s": map_s, "map_size": n, "map_workers": os.cpu_count(),
         "machine": {"processor": platform.processor(), "machine": platform.machine(), "cores": os.cpu_count(),
                     "python": platform.python_version()},
