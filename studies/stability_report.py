@@ -25,13 +25,15 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from hopopt.fileio import write_json_atomically, write_text_atomically
 from hopopt.params import load, with_gain_reading
 
 READINGS = ("moment", "per_inertia")
 FULL = {
     "controllers": ("hfa", "mpc", "nmpc"),
-    "v_forward": (0.5, 0.0),
+    "v_forward": (0.4, 0.0),
     "gain_map": ("hfa.K_R_flight={lo}:{hi}:12", "hfa.K_omega_flight={lo}:{hi}:12"),
     "inertia_lag": ("robot.inertia_diag[0:2]=0.02:0.12:12", "rotors.time_constant=0.005:0.06:12"),
     "raibert": ("hfa.k_v=0.08:0.24:6", "hfa.k_r=0.07:0.21:6"),
@@ -137,8 +139,14 @@ def _map_section(params, plan, out: Path, progress: bool, workers) -> tuple[list
         save_map_figures(result, out, stem=stem)
         record[stem] = result.to_json()
         ok = int((result.status == "ok").sum())
-        lines += [f"- `{stem}.png`: {quantity} over {x}" + (f" x {y}" if y else "") + f" ({ok} of {result.values.size} points computed; "
-                  f"parameter set at {', '.join(f'{v:g}' for v in result.paper_point)})."]  # fmt: skip
+        line = (f"- `{stem}.png`: {quantity} over {x}" + (f" x {y}" if y else "") + f" ({ok} of {result.values.size} points computed; "
+                f"parameter set at {', '.join(f'{v:g}' for v in result.paper_point)})")  # fmt: skip
+        if quantity == "spectral_radius" and ok:
+            found = result.values[np.isfinite(result.values)]
+            others = np.array(result.extra["non_vertical_spectral_radius"], dtype=float)
+            line += (f": spectral radius {found.min():.3f}-{found.max():.3f}; without the vertical flip mode "
+                     f"{np.nanmin(others):.3f}-{np.nanmax(others):.3f}")
+        lines.append(line + ".")
     lines.append("")
     return lines, record
 

@@ -142,23 +142,29 @@ def _margin_point(params: Params, phase: str, axis: str, sensing: str) -> tuple[
 
 
 def _orbit_point(params: Params, controller_factory: Callable, v_des: tuple[float, float]) -> tuple[float, float, str, float]:
-    """(rho, rho - 1, status, rho of the modes that are not mostly vertical) of the orbit at one grid point."""
-    from hopopt.analysis.stability.floquet import floquet
+    """(rho, rho - 1, status, rho of the modes that are not mostly vertical) of the orbit at one grid point.
+
+    The analytic Jacobian where the controller supports it (it falls back to
+    finite differences by itself where it cannot be trusted), else FD.
+    """
+    from hopopt.analysis.stability.floquet import analyse_orbit
     from hopopt.analysis.stability.hop import HopFailed
-    from hopopt.analysis.stability.orbit import OrbitNotFound, ReturnMap, find_orbit, jacobian_fd
+    from hopopt.analysis.stability.orbit import OrbitNotFound
+    from hopopt.analysis.stability.tick_jacobian import check_analytic_support
 
     try:
-        return_map = ReturnMap(params, controller_factory, v_des=v_des)
-        orbit = find_orbit(return_map)
-        J = jacobian_fd(return_map, orbit.fixed_point)
-        result = floquet(J.matrix, return_map.coordinates)
+        check_analytic_support(controller_factory(params))
+        method = "analytic"
+    except ValueError:
+        method = "fd"
+    try:
+        result = analyse_orbit(params, controller_factory, v_des=v_des, method=method, decay_hops=1).to_json()
     except (OrbitNotFound, HopFailed) as err:
         return math.nan, math.nan, f"no orbit found: {err}", math.nan
-    rho = float(result.spectral_radius)
+    rho = float(result["spectral_radius"])
     # The vertical mode (apex height and the leg rates) flips at 500 Hz whatever the Raibert gains;
     # the largest multiplier of the other modes is what the foot placement decides.
-    z = list(return_map.coordinates).index("z")
-    others = [abs(m) for m, v in zip(result.multipliers, result.eigenvectors.T) if abs(v[z]) < 0.5]
+    others = [v["modulus"] for v in result["eigenvectors"] if abs(complex(*v["components"]["z"])) < 0.5]
     return rho, rho - 1.0, "ok", float(max(others)) if others else math.nan
 
 
