@@ -561,11 +561,15 @@ def _try(return_map, x, counter: list):
     return ev, float(np.max(np.abs(ev.x_next - x)))
 
 
+NEW_BRANCH_GROWTH = 2.0  # a step onto an unvisited branch may raise the residual by at most this factor
+
+
 def _newton_step(return_map, x, dx, ev, residual, visited: set, counter: list):
     """The accepted Newton step (x, evaluation, residual, changed_branch) or None.
 
     The full step is taken if it lowers the residual, or if it lands on a
-    branch (signature) not visited yet: the map is piecewise smooth, and a
+    branch (signature) not visited yet with a residual below
+    `NEW_BRANCH_GROWTH` times the current one: the map is piecewise smooth, and a
     branch whose smooth extension has its fixed point beyond the branch's
     edge has no fixed point, so the step moves on to the branch the
     linearization points into. Otherwise backtrack (x + dx / 2, ... 5 more).
@@ -573,7 +577,10 @@ def _newton_step(return_map, x, dx, ev, residual, visited: set, counter: list):
     full = _try(return_map, x + dx, counter)
     if full is not None:
         changed = full[0].signature != ev.signature
-        if full[1] < (1.0 - 1e-3) * residual or (changed and full[0].signature not in visited):
+        new_branch = changed and full[0].signature not in visited
+        # A new branch is explored only while the residual stays within NEW_BRANCH_GROWTH of the
+        # current one: further, the linearization no longer points anywhere useful (seen diverging).
+        if full[1] < (1.0 - 1e-3) * residual or (new_branch and full[1] < NEW_BRANCH_GROWTH * residual):
             return x + dx, full[0], full[1], changed
     alpha = 0.5
     for _ in range(5):
