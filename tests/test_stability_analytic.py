@@ -125,6 +125,16 @@ def test_analytic_return_map_jacobian_matches_fd_on_the_in_place_orbit(analysis)
     assert analysis.decay_check.rel_error < 0.05
 
 
+def test_analytic_matches_fd_on_a_forward_orbit(params):
+    """At 0.4 m/s forward the Raibert offset, the swing-reaction feedforward (`hfa_flight_residual`)
+    and the non-symmetric QP rows are all nonzero, which the in-place orbit cannot exercise."""
+    forward = analyse_orbit(params, HFA, v_des=(0.4, 0.0), method="both")
+    assert forward.method == "analytic" and forward.analytic_fallback_reason is None
+    assert forward.orbit.newton_residual < 1e-8
+    assert abs(forward.orbit.fixed_point[COORDINATES.index("v_x")]) > 0.3  # a genuinely forward orbit
+    assert forward.fd_vs_analytic_max_rel < 1e-4  # measured 8.6e-5 (z / q_2)
+
+
 def test_analysis_json_reports_both_jacobians(analysis):
     record = json.loads(json.dumps(analysis.to_json(), allow_nan=False))
     assert record["method"] == "analytic" and record["requested_method"] == "both"

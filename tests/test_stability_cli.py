@@ -117,3 +117,23 @@ def test_orbit_that_newton_cannot_find_exits_non_zero_without_traceback(tmp_path
     line = _error_line(capsys)
     assert "no orbit found" in line and "last residual" in line
     assert not (tmp_path / "out" / "orbit.json").exists()  # nothing half-written
+
+
+@pytest.mark.parametrize("command", [["margins"], ["orbit"], ["map", "--x", "hfa.K_R_flight=10:100:2"]])
+def test_out_that_is_a_file_is_rejected_before_computing(tmp_path, capsys, command):
+    afile = tmp_path / "afile"
+    afile.write_text("keep me")
+    assert cli_main(["stability", *command, "--out", str(afile)]) == 1
+    assert "exists and is not a folder" in _error_line(capsys)
+    assert afile.read_text() == "keep me"
+
+
+def test_same_parameter_on_both_axes_and_bad_indices_are_rejected(tmp_path, capsys):
+    argv = ["stability", "map", "--x", "robot.inertia_diag[0:2]=0.03:0.05:2", "--y", "robot.inertia_diag[1]=0.03:0.05:2",
+            "--out", str(tmp_path)]  # fmt: skip
+    assert cli_main(argv) == 1
+    assert "set the same parameter entry" in _error_line(capsys)
+    assert cli_main(["stability", "map", "--x", "robot.inertia_diag[5]=0.03:0.05:2", "--out", str(tmp_path)]) == 1
+    assert "outside the 3-vector" in _error_line(capsys)
+    assert cli_main(["stability", "orbit", "--workers", "0", "--out", str(tmp_path)]) == 1
+    assert "--workers must be a positive integer" in _error_line(capsys)

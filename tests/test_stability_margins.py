@@ -432,3 +432,17 @@ def test_wrong_types_raise_type_error(params):
         _model(K_omega=True)
     with pytest.raises(TypeError, match="results"):
         M.save_margin_figures({"flight": {"roll": 1.0}}, "/tmp/unused")
+
+
+@pytest.mark.parametrize("axis", ["roll", "pitch"])
+def test_rotor_path_gain_is_what_the_propeller_allocator_realizes(params, axis):
+    """The closed-form realized fraction of the regularized propeller QP against the controller's own allocator."""
+    from hopopt.hfa.allocation import propeller_residual
+
+    i = {"roll": 0, "pitch": 1}[axis]
+    tau = np.zeros(3)
+    tau[i] = 0.02  # N m, inside the min-norm region (no thrust bound touched)
+    realized = propeller_residual(tau, np.eye(3), params).tau_rotor[i] - propeller_residual(np.zeros(3), np.eye(3), params).tau_rotor[i]
+    gain = M.loop_model(params, "flight", axis).actuator_gain
+    assert realized / tau[i] == pytest.approx(gain, abs=1e-9)
+    assert 1 - gain == pytest.approx(1.4e-5, rel=0.1)  # lambda / sigma^2 of the 1e-6 regularization

@@ -1,12 +1,10 @@
 """The hopping orbit of the HFA: one hop against `simulate`, section coordinates, Newton shooting, FD Jacobian, decay.
 
-The in-place orbit uses the default parameters (`configs/pro_omega2.toml`):
-it is a genuine fixed point of the re-synchronised return map (thrusts at
-T_base / 3 and no flight ringing on it), with a stable horizontal block
-(|lambda| ~ 0.57) and a vertical flip multiplier ~ -2.09 (the 500 Hz
-liftoff switch, see `test_stability_floquet.py`). The alternative flight
-gains (2.7, 1.8) were also analysed; they make the horizontal pair ~ -5.5
-and are not used here.
+The in-place orbit uses the default parameters (`configs/pro_omega2.toml`,
+flight gains read per unit inertia): it is a genuine fixed point of the
+re-synchronised return map (thrusts at T_base / 3 on it), with a stable
+horizontal block (|lambda| ~ 0.59) and a vertical flip multiplier ~ -2.09
+(the 500 Hz phase switches, see `test_stability_floquet.py`).
 """
 
 from __future__ import annotations

@@ -170,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as err:  # ParameterError, ScenarioError, bad arguments
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except OSError as err:  # a file that could not be written: one line, not a traceback
+        print(f"error: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

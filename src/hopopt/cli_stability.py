@@ -21,6 +21,27 @@ def _float_or_none(x):
     return None if x is None or not math.isfinite(x) else float(x)
 
 
+def _check_outputs(args) -> None:
+    """--out must be (or become) a writable folder and --json a file path: checked before any computing."""
+    for flag, path, folder in (("--out", Path(args.out), True), ("--json", None if args.json is None else Path(args.json), False)):
+        if path is None:
+            continue
+        if folder and path.exists() and not path.is_dir():
+            raise ValueError(f"{flag} {path}: exists and is not a folder")
+        if not folder and path.is_dir():
+            raise ValueError(f"{flag} {path}: is a folder; give a file path")
+        parent = path if folder else path.parent
+        while not parent.exists():
+            parent = parent.parent
+        if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+            raise ValueError(f"{flag} {path}: cannot write under {parent}")
+
+
+def _check_workers(args) -> None:
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be a positive integer (got {args.workers})")
+
+
 def _write_json(args, out: Path, name: str, payload) -> list[Path]:
     paths = [write_json_atomically(out / f"{name}.json", payload)]
     if args.json:
@@ -33,6 +54,7 @@ def _write_json(args, out: Path, name: str, payload) -> list[Path]:
 
 def _margins(args) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
+    _check_outputs(args)
     from hopopt.analysis.stability.margins import all_margins, save_margin_figures
     from hopopt.analysis.stability.vertical import vertical_loop
 
@@ -85,6 +107,8 @@ def _parse_v_des(values) -> tuple[float, float]:
 
 def _orbit(args) -> int:
     # Arguments first: a bad one is reported before anything is imported or computed.
+    _check_outputs(args)
+    _check_workers(args)
     v_des = _parse_v_des(args.v_des)
     if args.plant != "srb":
         raise ValueError(f"the orbit analysis runs on the SRB plant only (got --plant {args.plant})")
@@ -97,7 +121,7 @@ def _orbit(args) -> int:
     factory = ControllerFactory(args.controller)
     try:
         analysis = analyse_orbit(params, factory, v_des=v_des, method=args.method, progress=_progress_printer(args),
-                                 workers=args.workers or os.cpu_count() or 1)
+                                 workers=args.workers or (os.cpu_count() or 1))
     except (OrbitNotFound, HopFailed) as err:  # a result, not a bug: no traceback
         print(f"error: no orbit found for {args.controller} at v_des = ({v_des[0]:g}, {v_des[1]:g}) m/s: {err}", file=sys.stderr)
         return 2
@@ -124,6 +148,8 @@ def _orbit(args) -> int:
 
 def _map(args) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
+    _check_outputs(args)
+    _check_workers(args)
     from hopopt.analysis.stability.maps import parameter_map, parse_axis, save_map_figures
     from hopopt.experiment import ControllerFactory
 

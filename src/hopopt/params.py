@@ -585,6 +585,8 @@ def scalar_path_value(params: Params, path: str) -> float:
     if isinstance(value, tuple):
         if index is None:
             raise ParameterError(f"{path}: is a vector of {len(value)}; address an entry or a slice, e.g. {name}[0]")
+        if isinstance(index, int) and not -len(value) <= index < len(value):
+            raise ParameterError(f"{path}: index {index} is outside the {len(value)}-vector {name}")
         picked = value[index]
         picked = picked if isinstance(picked, tuple) else (picked,)
         if not picked:

@@ -1004,7 +1004,13 @@ def propeller_residual(tau_res, R, params: Params) -> PropellerResult:
 
 
 def flight_allocation(tau_des, R, params: Params) -> FlightAllocationResult:
-    """Flight: f_c = 0, so tau_leg_alloc = 0 and the rotors take tau_res = tau_des around T_base."""
+    """Flight: f_c = 0, so tau_leg_alloc = 0 and the rotors take tau_res = tau_des around T_base.
+
+    This is the paper's flight allocation with the leg still (no hip torques).
+    `HFAController` adds the moment that cancels its hip torques' reaction
+    (`hfa_flight_residual`, "Swing reaction" in `hfa.planner`) before the
+    same propeller QP.
+    """
     tau_des = finite_vector("tau_des", tau_des, 3)
     propeller = PropellerAllocator(_check_params(params)).solve(tau_des, R)
     return FlightAllocationResult(f_c=np.zeros(3), tau_leg_alloc=np.zeros(3), tau_res=tau_des.copy(), propeller=propeller)

@@ -230,7 +230,11 @@ def compare_jacobians(analytic, fd, threshold: float = 1e-3) -> tuple[float, tup
 
 
 def _controller_label(factory, controller) -> str:
-    # functools.partial(make_controller, "hfa") is what the CLI passes: report its name.
+    # The CLI and the studies pass a factory with a `name` (hopopt.experiment.ControllerFactory);
+    # functools.partial(make_controller, "hfa") works too. Otherwise the controller's class.
+    name = getattr(factory, "name", None)
+    if isinstance(name, str):
+        return name
     if isinstance(factory, functools.partial) and factory.args and isinstance(factory.args[0], str):
         return factory.args[0]
     return type(controller).__name__

@@ -53,7 +53,7 @@ located inside its tick: the tick's sub-steps are replayed from the tick's
 start (exactly the sub-steps `advance` took), and inside the sub-step where
 v_z changes sign the crossing is found by Brent's method on the plant's step
 map s -> v_z(step(state, u, s)) (as `HybridIntegrator._locate` does for
-events) to `APEX_TIME_TOL` = 1e-12 s, below the requested 1e-10 s.
+events) to `APEX_TIME_TOL` = 1e-12 s, below the simulator's 1e-10 s event bracket.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ from hopopt.sim.sensing import Estimator, preset
 
 __all__ = ["HopFailed", "HopRecord", "HopSimulator", "flat_terrain", "APEX_TIME_TOL", "SUPPORTED_PLANTS"]
 
-APEX_TIME_TOL = 1e-12  # s, bracket of the apex root (the brief asks for 1e-10 s)
+APEX_TIME_TOL = 1e-12  # s, bracket of the apex root (the simulator locates events to 1e-10 s)
 SUPPORTED_PLANTS = ("srb",)
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import os
+import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from functools import partial
@@ -204,6 +205,8 @@ def parameter_map(
     for a in (x, y):
         if a is not None:
             scalar_path_value(params, a.path)
+    if y is not None and _entries(params, x.path) & _entries(params, y.path):
+        raise ValueError(f"x ({x.path}) and y ({y.path}) set the same parameter entry; a map needs two different ones")
     x = replace(x, unit=_unit(params, x.path))
     y = None if y is None else replace(y, unit=_unit(params, y.path))
     if quantity == "phase_margin":
@@ -236,9 +239,9 @@ def parameter_map(
     boundary = np.full(shape, np.nan)
     status = np.full(shape, "", dtype=object)
     secondary = np.full(shape, np.nan)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
+        raise ValueError(f"workers must be a positive integer (got {workers!r})")
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
-    if workers < 1:
-        raise ValueError(f"workers must be a positive integer (got {workers})")
     bar = _progress_bar(len(points), quantity) if progress else None
 
     def record(index, outcome):
@@ -271,6 +274,21 @@ def parameter_map(
             "non_vertical_spectral_radius": [[None if not math.isfinite(v) else float(v) for v in row] for row in secondary],
         },
     )  # fmt: skip
+
+
+def _entries(params: Params, path: str) -> set[tuple[str, int]]:
+    """The (parameter, entry) pairs a path sets: ("hfa.k_z", 0), or one per entry of a vector slice."""
+    name, _, rest = path.partition("[")
+    value = params.quantities[name].value
+    if not isinstance(value, tuple):
+        return {(name, 0)}
+    spec = rest.rstrip("]")
+    if ":" in spec:
+        lo, hi = spec.split(":", 1)
+        picked = range(len(value))[slice(int(lo) if lo else None, int(hi) if hi else None)]
+    else:
+        picked = [range(len(value))[int(spec)]]
+    return {(name, i) for i in picked}
 
 
 def _unit(params: Params, path: str) -> str:
@@ -332,13 +350,23 @@ def save_map_figures(result: MapResult, out_dir, stem: str = "map") -> list[Path
         ax.legend(loc="best", fontsize=8)
     ax.set_xlabel(_label(result.x))
     ax.set_title(title + "\nblack: stability boundary", fontsize=9)
+    # Both figures are drawn to temporary names first and renamed only when both exist.
+    staged = []
+    try:
+        for ext in ("png", "pdf"):
+            fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{stem}.", suffix=f".{ext}")
+            os.close(fd)
+            staged.append((Path(tmp), out / f"{stem}.{ext}"))
+            fig.savefig(tmp, dpi=150, format=ext)
+    except BaseException:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)
     paths = []
-    for ext in ("png", "pdf"):
-        path = out / f"{stem}.{ext}"
-        tmp = out / f".{stem}.tmp.{ext}"
-        fig.savefig(tmp, dpi=150)
-        os.replace(tmp, path)
-        paths.append(path)
-    plt.close(fig)
+    for tmp, final in staged:
+        os.replace(tmp, final)
+        paths.append(final)
     paths.append(write_json_atomically(out / f"{stem}.json", result.to_json()))
     return paths

@@ -19,7 +19,7 @@ is modelled as the controller and the SRB plant close it in the simulator
   z^-1 registers.
 * **Actuator**: flight: the rotors; the propeller QP `eq:prop_residual_lsq`
   realizes the commanded (roll, pitch) moment (`actuator_gain`, the
-  incremental fraction the actual allocator realizes at the upright hover
+  incremental fraction the allocator realizes at the upright hover
   attitude: 1 - lambda / sigma^2 of its 1e-6 regularization, i.e. 1 - 1.4e-5)
   and each thrust follows the first-order lag `rotors.time_constant`
   (`hopopt.sim.actuators`), so the realized moment does too. Stance: the
@@ -54,6 +54,7 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.optimize import brentq, linprog
 
+from hopopt.models.rotors import Rotors
 from hopopt.params import Params, attitude_gains
 from hopopt.sim.sensing import SensingPreset, preset
 
@@ -227,23 +228,18 @@ def _sensing_delay(sensing) -> tuple[str, float]:
 def _realized_fraction(params: Params, axis: str) -> float:
     """Incremental (roll or pitch) moment the propeller QP realizes per N m commanded, upright (R = I).
 
-    Evaluated with the controller's own allocator on a moment well inside
-    the thrust bounds (1 % of T_base / 3 times the arm), minus the moment of
-    a zero command (the baseline's, zero for a symmetric layout).
+    Inside the thrust bounds `eq:prop_residual_lsq` with its regularization
+    lambda (`hfa.residual_regularization`) is min ||A dt - tau||^2 + lambda
+    ||dt||^2, A = the roll/pitch rows of the body moment map M_t
+    (`hopopt.models.rotors.Rotors`), so dt = (A^T A + lambda I)^-1 A^T tau
+    and the realized moment is A (A^T A + lambda I)^-1 A^T tau: the fraction
+    is that matrix's diagonal entry of the axis (1 - 1.4e-5 by default).
     """
-    # Imported here: the allocator builds CasADi Functions (ms), needed only by flight models.
-    from hopopt.hfa.allocation import propeller_residual
-
+    A = np.asarray(Rotors(params).moment_map_body)[0:2, :]
+    lam = params.hfa.residual_regularization
+    realized = A @ np.linalg.solve(A.T @ A + lam * np.eye(3), A.T)
     i = _AXIS_INDEX[axis]
-    probe = 0.01 * params.robot.limits.T_base / 3.0 * params.robot.rotors.arm_radius
-    if probe <= 0:  # no baseline thrust: the QP is still linear at a small demand
-        probe = 1e-3 * params.robot.limits.t_max * params.robot.rotors.arm_radius
-    tau = np.zeros(3)
-    tau[i] = probe
-    R = np.eye(3)
-    moved = propeller_residual(tau, R, params).tau_rotor[i]
-    rest = propeller_residual(np.zeros(3), R, params).tau_rotor[i]
-    return float((moved - rest) / probe)
+    return float(realized[i, i])
 
 
 def rotor_moment_bounds(params: Params, axis: str) -> tuple[float, float]:
