@@ -23,6 +23,7 @@ import argparse
 import math
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -123,16 +124,18 @@ def _map_section(params, plan, out: Path, progress: bool, workers) -> tuple[list
     lo_r, hi_r = g.K_R_flight / 30, g.K_R_flight * 2
     lo_w, hi_w = g.K_omega_flight / 30, g.K_omega_flight * 2
     gain_x, gain_y = (a.format(lo=lo, hi=hi) for a, lo, hi in zip(plan["gain_map"], (lo_r, lo_w), (hi_r, hi_w)))
+    other = "moment" if g.gain_units_flight == "per_inertia" else "per_inertia"
     specs = [
-        ("map_flight_gains", gain_x, gain_y, "phase_margin", "flight"),
-        ("map_inertia_lag", *plan["inertia_lag"], "phase_margin", "flight"),
-        ("map_raibert", *plan["raibert"], "spectral_radius", None),
+        ("map_flight_gains", gain_x, gain_y, "phase_margin", "flight", params),
+        (f"map_inertia_lag_{g.gain_units_flight}", *plan["inertia_lag"], "phase_margin", "flight", params),
+        (f"map_inertia_lag_{other}", *plan["inertia_lag"], "phase_margin", "flight", with_gain_reading(params, "flight", other)),
+        ("map_raibert", *plan["raibert"], "spectral_radius", None, params),
     ]
     lines = ["## Maps", ""]
     record = {}
-    for stem, x, y, quantity, phase in specs:
+    for stem, x, y, quantity, phase, p in specs:
         result = parameter_map(
-            params, parse_axis(x, params), None if y is None else parse_axis(y, params), quantity=quantity,
+            p, parse_axis(x, p), None if y is None else parse_axis(y, p), quantity=quantity,
             phase=phase or "flight", controller_factory=ControllerFactory("hfa") if quantity == "spectral_radius" else None,
             controller_name="hfa", workers=workers, progress=progress,
         )  # fmt: skip
@@ -145,10 +148,32 @@ def _map_section(params, plan, out: Path, progress: bool, workers) -> tuple[list
             found = result.values[np.isfinite(result.values)]
             others = np.array(result.extra["non_vertical_spectral_radius"], dtype=float)
             line += (f": spectral radius {found.min():.3f}-{found.max():.3f}; without the vertical flip mode "
-                     f"{np.nanmin(others):.3f}-{np.nanmax(others):.3f}")
+                     f"{np.nanmin(others):.3f}-{np.nanmax(others):.3f} (`{stem}_non_vertical.png`)")
+            # The flip mode dominates everywhere; the map that the foot placement decides is the other modes'.
+            save_map_figures(replace(result, values=others, boundary=others - 1.0), out, stem=f"{stem}_non_vertical")
         lines.append(line + ".")
+    lines += ["", "With the per-inertia reading the gains move with `robot.inertia_diag`, so its inertia axis above",
+              "only moves the lag's effect. The plant's inertia differing from the one the gains assume",
+              "(gains fixed from the parameter set, plant roll inertia varied, `loop_model(..., inertia=)`):", ""]
+    lines += _mismatch_table(params)
     lines.append("")
     return lines, record
+
+
+def _mismatch_table(params) -> list[str]:
+    from hopopt.analysis.stability.margins import loop_model, margins
+
+    inertias = (0.02, 0.03, 0.045, 0.06, 0.09, 0.12)
+    rows = ["| flight reading | " + " | ".join(f"I = {i:g} kg m^2" for i in inertias) + " |",
+            "|---|" + "---|" * len(inertias)]  # fmt: skip
+    for reading in READINGS:
+        p = with_gain_reading(params, "flight", reading)
+        cells = []
+        for inertia in inertias:
+            m = margins(loop_model(p, "flight", "roll", inertia=inertia))
+            cells.append(f"{m.phase_margin_deg:.1f} deg" + ("" if m.stable else " (unstable)"))
+        rows.append(f"| {reading} | " + " | ".join(cells) + " |")
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -65,6 +65,13 @@ def test_stability_report_reduced(tmp_path):
     assert len(maps["map_flight_gains"]["values"]) == 3 and maps["map_flight_gains"]["paper_point"] == [60.0, 40.0]
     raibert = maps["map_raibert"]
     assert raibert["status"] == [["ok", "ok"]] and raibert["quantity"] == "spectral_radius"
-    for stem in ("map_flight_gains", "map_inertia_lag", "map_raibert", "margins_moment_bode", "margins_per_inertia_nyquist"):
+    for stem in ("map_flight_gains", "map_inertia_lag_per_inertia", "map_inertia_lag_moment", "map_raibert",
+                 "map_raibert_non_vertical", "margins_moment_bode", "margins_per_inertia_nyquist"):
         assert (tmp_path / f"{stem}.png").is_file() and (tmp_path / f"{stem}.pdf").is_file()
     assert "| hfa | (0, 0) |" in report and "Reduced run" in report
+    # The moment reading's flight loop is unstable on the assumed inertia, the per-inertia one is not.
+    lines = report.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| flight reading |"))
+    rows = {line.split("|")[1].strip(): line for line in lines[start + 2 : start + 4]}
+    assert "(unstable)" in rows["moment"].split("|")[4]  # I = 0.045 kg m^2
+    assert "(unstable)" not in rows["per_inertia"]
