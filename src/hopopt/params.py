@@ -20,7 +20,8 @@ import tomllib
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from types import MappingProxyType
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -270,10 +271,10 @@ _SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
 
 # How Table I's attitude gains are read (`hfa.gain_units_stance`,
 # `hfa.gain_units_flight`), with the unit each reading gives K_R and K_omega in the file.
-GAIN_UNITS: dict[str, tuple[str, str]] = {
+GAIN_UNITS: Mapping[str, tuple[str, str]] = MappingProxyType({
     "moment": ("N m/rad", "N m s/rad"),  # moment per rad and per rad/s
     "per_inertia": ("1/s^2", "1/s"),  # angular acceleration per rad and per rad/s, times the inertia
-}
+})
 
 
 _SOURCES = ("paper", "paper, interpreted", "assumed")  # interpreted: a paper value whose units the paper leaves open
