@@ -90,19 +90,22 @@ def _orbit_section(params, plan, progress: bool) -> tuple[list[str], dict]:
     cases = [(c, (0.0, 0.0)) for c in plan["controllers"]]
     if plan["v_forward"] is not None:
         cases += [(c, plan["v_forward"]) for c in plan["controllers"]]
-    lines = ["## Hopping orbits (SRB plant, ideal sensing, finite-difference return map)", "",
+    lines = ["## Hopping orbits (SRB plant, ideal sensing)", "",
+             "The HFA's Jacobian is analytic, checked against central differences (`FD vs analytic`); the baselines' by FD.", "",
              "| controller | v_des (m/s) | period (s) | apex (m) | spectral radius | hops to decay 10x | Newton residual | "
-             "decay check (measured / predicted) | dominant multipliers |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "decay check (measured / predicted) | FD vs analytic | dominant multipliers |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     record = {}
     for name, v_des in cases:
         key = f"{name}_{v_des[0]:g}_{v_des[1]:g}"
         try:
             say = (lambda message: print(message, flush=True)) if progress else None
-            result = analyse_orbit(params, ControllerFactory(name), v_des=v_des, method="fd", progress=say,
+            method = "both" if name == "hfa" else "fd"  # the analytic Jacobian is the HFA's; "both" shows it agrees
+            result = analyse_orbit(params, ControllerFactory(name), v_des=v_des, method=method, progress=say,
                                    workers=os.cpu_count() or 1).to_json()
         except (OrbitNotFound, HopFailed) as err:
             record[key] = {"error": str(err)}
-            lines.append(f"| {name} | {v_des} | no orbit found: {err} | | | | | | |")
+            lines.append(f"| {name} | ({v_des[0]:g}, {v_des[1]:g}) | no orbit found: {err} | | | | | | | |")
             continue
         record[key] = result
         mults = sorted((complex(*m) for m in result["multipliers"]), key=abs, reverse=True)[:3]
@@ -111,6 +114,7 @@ def _orbit_section(params, plan, progress: bool) -> tuple[list[str], dict]:
         lines.append(f"| {name} | ({v_des[0]:g}, {v_des[1]:g}) | {result['period_s']:.4f} | {result['apex_height_m']:.4f} | "
                      f"{result['spectral_radius']:.4f} | {_fmt(result['hops_to_decay_10x'], 1)} | {result['newton_residual']:.1e} | "
                      f"{_fmt(measured, 4)} / {_fmt(check.get('predicted'), 4)} | "
+                     f"{'n/a' if result['fd_vs_analytic_max_rel'] is None else format(result['fd_vs_analytic_max_rel'], '.1e')} | "
                      + ", ".join(f"{m.real:+.3f}{m.imag:+.3f}j" for m in mults) + " |")  # fmt: skip
     lines.append("")
     return lines, record

@@ -68,7 +68,7 @@ def test_stability_report_reduced(tmp_path):
     for stem in ("map_flight_gains", "map_inertia_lag_per_inertia", "map_inertia_lag_moment", "map_raibert",
                  "map_raibert_non_vertical", "margins_moment_bode", "margins_per_inertia_nyquist"):
         assert (tmp_path / f"{stem}.png").is_file() and (tmp_path / f"{stem}.pdf").is_file()
-    assert "| hfa | (0, 0) |" in report and "Reduced run" in report
+    assert "| hfa | (0, 0) |" in report and "FD vs analytic" in report and "Reduced run" in report
     # The moment reading's flight loop is unstable on the assumed inertia, the per-inertia one is not.
     lines = report.splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("| flight reading |"))
