@@ -554,8 +554,9 @@ def _start(return_map, x0, n: int) -> np.ndarray:
 def _try(return_map, x, counter: list):
     """(evaluation, residual) at x, or None if the hop fails or a Newton trial left the section's domain."""
     counter[0] += 1
-    roll, pitch = x[COORDINATES.index("roll")], x[COORDINATES.index("pitch")]
-    if not (np.isfinite(x).all() and abs(roll) < math.pi / 2 and abs(pitch) < math.pi / 2):
+    names = tuple(return_map.coordinates)
+    tilts = [x[names.index(name)] for name in ("roll", "pitch") if name in names]
+    if not (np.isfinite(x).all() and all(abs(angle) < math.pi / 2 for angle in tilts)):
         return None  # a tilt past 90 deg has no ZYX roll/pitch (and is a fall anyway)
     try:
         ev = evaluate(return_map, x)
