@@ -1,6 +1,6 @@
 """Linearized stability analysis of the HFA and its baselines: loop margins, the hopping orbit, gain maps.
 
-Modules: `margins` and `vertical` (linear loop models built from `Params`),
+Modules: `loops`, `margins` and `vertical` (linear loop models built from `Params`, their margins),
 `hop`, `orbit`, `floquet` (the apex return map, Newton shooting, multipliers,
 `analyse_orbit`), `saltation`, `tick_jacobian`, `analytic` (the return map's
 Jacobian analytically), `vertical_hopper` (1D reference), `maps` (parameter

@@ -9,7 +9,7 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.optimize import brentq
 
-from hopopt.analysis.stability.margins import _json_number, _positive
+from hopopt.analysis.stability.loops import _json_number, _positive
 from hopopt.params import Params
 
 __all__ = ["VerticalLoop", "vertical_loop"]
