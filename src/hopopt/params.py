@@ -40,6 +40,8 @@ __all__ = [
     "with_values",
     "with_gain_reading",
     "scalar_path_value",
+    "resolve_path",
+    "ParameterPath",
     "load",
     "default_config_path",
     "validate",
@@ -577,27 +579,52 @@ def _split_path(path: str) -> tuple[str, slice | int | None]:
         raise ParameterError(f"{path}: an index must look like [i] or [lo:hi] with integers") from None
 
 
-def scalar_path_value(params: Params, path: str) -> float:
-    """The value at a dotted parameter path (a scalar, or the first entry of a vector slice)."""
+@dataclass(frozen=True)
+class ParameterPath:
+    """A dotted parameter path resolved against a parameter set: the parameter's dotted `name`,
+    the `entries` it addresses ((0,) for a scalar, the vector indices of an entry or a slice)
+    and the parameter's `unit`."""
+
+    name: str
+    entries: tuple[int, ...]
+    vector: bool
+    unit: str
+
+
+def resolve_path(params: Params, path: str) -> ParameterPath:
+    """Check a path (`hfa.k_z`, `robot.inertia_diag[0]`, `robot.inertia_diag[0:2]`) names numeric entries.
+
+    Raises `ParameterError` naming the path: no such parameter, a vector without
+    an index, an index outside the vector or an empty slice, an index on a
+    scalar, a parameter that is not a number.
+    """
     name, index = _split_path(path)
     if name not in params.quantities:
         raise ParameterError(f"{path}: no such parameter (see `hopopt params show`)")
-    value = params.quantities[name].value
+    quantity = params.quantities[name]
+    value = quantity.value
     if isinstance(value, tuple):
         if index is None:
             raise ParameterError(f"{path}: is a vector of {len(value)}; address an entry or a slice, e.g. {name}[0]")
         if isinstance(index, int) and not -len(value) <= index < len(value):
             raise ParameterError(f"{path}: index {index} is outside the {len(value)}-vector {name}")
-        picked = value[index]
-        picked = picked if isinstance(picked, tuple) else (picked,)
-        if not picked:
+        picked = range(len(value))[index]
+        entries = tuple(picked) if isinstance(picked, range) else (picked,)
+        if not entries:
             raise ParameterError(f"{path}: the slice selects no entry of the {len(value)}-vector")
-        return float(picked[0])
+        return ParameterPath(name, entries, True, quantity.unit)
     if index is not None:
         raise ParameterError(f"{path}: {name} is a scalar; drop the index")
     if isinstance(value, str) or isinstance(value, bool):
         raise ParameterError(f"{path}: is not a numeric parameter (value {value!r})")
-    return float(value)
+    return ParameterPath(name, (0,), False, quantity.unit)
+
+
+def scalar_path_value(params: Params, path: str) -> float:
+    """The value at a dotted parameter path (a scalar, or the first entry of a vector slice)."""
+    resolved = resolve_path(params, path)
+    value = params.quantities[resolved.name].value
+    return float(value[resolved.entries[0]] if resolved.vector else value)
 
 
 def _as_data(params: Params) -> dict[str, dict[str, dict]]:
@@ -638,18 +665,15 @@ def with_values(params: Params, values: dict[str, float]) -> Params:
     """
     data = _as_data(params)
     for path, new in values.items():
-        scalar_path_value(params, path)  # checks the path
+        resolved = resolve_path(params, path)
         if isinstance(new, bool) or not isinstance(new, (int, float, np.floating, np.integer)):
             raise ParameterError(f"{path}: value must be a number (got {type(new).__name__} {new!r})")
-        name, index = _split_path(path)
-        section, key = name.split(".", 1)
+        section, key = resolved.name.split(".", 1)
         entry = data[section][key]
-        if index is None:
-            entry["value"] = int(new) if isinstance(entry["value"], int) and float(new).is_integer() else float(new)
+        if resolved.vector:
+            for i in resolved.entries:
+                entry["value"][i] = float(new)
         else:
-            vector = entry["value"]
-            picked = range(len(vector))[index]
-            for i in picked if isinstance(picked, range) else [picked]:
-                vector[i] = float(new)
+            entry["value"] = int(new) if isinstance(entry["value"], int) and float(new).is_integer() else float(new)
         entry["reason"] = f"changed from the file for a parameter map ({entry['reason']})"
     return validate(data, f"{params.source_path} (changed: {', '.join(f'{k}={v!r}' for k, v in values.items())})")

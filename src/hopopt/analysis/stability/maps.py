@@ -36,8 +36,9 @@ from typing import Callable
 
 import numpy as np
 
+from hopopt.analysis.stability.orbit import _check_workers
 from hopopt.fileio import write_json_atomically
-from hopopt.params import ParameterError, Params, scalar_path_value, with_values
+from hopopt.params import ParameterError, Params, resolve_path, scalar_path_value, with_values
 
 __all__ = ["MapAxis", "MapResult", "QUANTITIES", "parse_axis", "parameter_map", "save_map_figures"]
 
@@ -83,7 +84,7 @@ def parse_axis(text: str, params: Params | None = None) -> MapAxis:
         raise ValueError(f"{text}: LO must be below HI (got {lo} >= {hi})")
     path = path.strip()
     if params is not None:
-        scalar_path_value(params, path)  # a ParameterError (ValueError) names a path that is not a scalar
+        resolve_path(params, path)  # a ParameterError (ValueError) names a path that is not a scalar
     return MapAxis(path, lo, hi, n)
 
 
@@ -202,13 +203,12 @@ def parameter_map(
         raise ValueError(f"quantity must be one of {QUANTITIES} (got {quantity!r})")
     if not isinstance(x, MapAxis) or (y is not None and not isinstance(y, MapAxis)):
         raise TypeError("x and y must be MapAxis (see parse_axis)")
-    for a in (x, y):
-        if a is not None:
-            scalar_path_value(params, a.path)
-    if y is not None and _entries(params, x.path) & _entries(params, y.path):
+    x_path = resolve_path(params, x.path)
+    y_path = None if y is None else resolve_path(params, y.path)
+    if y_path is not None and x_path.name == y_path.name and set(x_path.entries) & set(y_path.entries):
         raise ValueError(f"x ({x.path}) and y ({y.path}) set the same parameter entry; a map needs two different ones")
-    x = replace(x, unit=_unit(params, x.path))
-    y = None if y is None else replace(y, unit=_unit(params, y.path))
+    x = replace(x, unit=x_path.unit)
+    y = None if y is None else replace(y, unit=y_path.unit)
     if quantity == "phase_margin":
         if phase not in ("flight", "stance"):
             raise ValueError(f"phase must be 'flight' or 'stance' (got {phase!r})")
@@ -239,9 +239,7 @@ def parameter_map(
     boundary = np.full(shape, np.nan)
     status = np.full(shape, "", dtype=object)
     secondary = np.full(shape, np.nan)
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1):
-        raise ValueError(f"workers must be a positive integer (got {workers!r})")
-    workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    workers = (os.cpu_count() or 1) if workers is None else _check_workers(workers)
     bar = _progress_bar(len(points), quantity) if progress else None
 
     def record(index, outcome):
@@ -274,25 +272,6 @@ def parameter_map(
             "non_vertical_spectral_radius": [[None if not math.isfinite(v) else float(v) for v in row] for row in secondary],
         },
     )  # fmt: skip
-
-
-def _entries(params: Params, path: str) -> set[tuple[str, int]]:
-    """The (parameter, entry) pairs a path sets: ("hfa.k_z", 0), or one per entry of a vector slice."""
-    name, _, rest = path.partition("[")
-    value = params.quantities[name].value
-    if not isinstance(value, tuple):
-        return {(name, 0)}
-    spec = rest.rstrip("]")
-    if ":" in spec:
-        lo, hi = spec.split(":", 1)
-        picked = range(len(value))[slice(int(lo) if lo else None, int(hi) if hi else None)]
-    else:
-        picked = [range(len(value))[int(spec)]]
-    return {(name, i) for i in picked}
-
-
-def _unit(params: Params, path: str) -> str:
-    return params.quantities[path.split("[", 1)[0]].unit
 
 
 def _progress_bar(total: int, quantity: str):
