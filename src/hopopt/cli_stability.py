@@ -17,10 +17,6 @@ from hopopt.fileio import write_json_atomically
 from hopopt.params import load
 
 
-def _float_or_none(x):
-    return None if x is None or not math.isfinite(x) else float(x)
-
-
 def _check_outputs(args) -> None:
     """--out must be (or become) a writable folder and --json a file path: checked before any computing."""
     for flag, path, folder in (("--out", Path(args.out), True), ("--json", None if args.json is None else Path(args.json), False)):

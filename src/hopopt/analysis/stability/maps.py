@@ -88,6 +88,11 @@ def parse_axis(text: str, params: Params | None = None) -> MapAxis:
     return MapAxis(path, lo, hi, n)
 
 
+def _json_grid(values) -> list[list[float | None]]:
+    """A 2D grid as JSON rows, NaN (nothing found) as None."""
+    return [[None if not math.isfinite(v) else float(v) for v in row] for row in np.asarray(values, dtype=float)]
+
+
 @dataclass(frozen=True)
 class MapResult:
     """A computed map. values: (ny, nx) (ny = 1 for a 1D map), NaN where nothing was found;
@@ -112,9 +117,6 @@ class MapResult:
         return "deg" if self.quantity == "phase_margin" else "-"
 
     def to_json(self) -> dict:
-        def grid(a):
-            return [[None if not math.isfinite(v) else float(v) for v in row] for row in np.asarray(a, dtype=float)]
-
         return {
             "quantity": self.quantity,
             "unit": self.unit,
@@ -123,8 +125,8 @@ class MapResult:
             "controller": self.controller,
             "x": self.x.to_json(),
             "y": None if self.y is None else self.y.to_json(),
-            "values": grid(self.values),
-            "boundary": grid(self.boundary),
+            "values": _json_grid(self.values),
+            "boundary": _json_grid(self.boundary),
             "status": self.status.tolist(),
             "paper_point": list(self.paper_point),
             **self.extra,
@@ -269,7 +271,7 @@ def parameter_map(
         controller=controller_name,
         extra={"sensing": sensing} if quantity == "phase_margin" else {
             "v_des": [float(v) for v in v_des],
-            "non_vertical_spectral_radius": [[None if not math.isfinite(v) else float(v) for v in row] for row in secondary],
+            "non_vertical_spectral_radius": _json_grid(secondary),
         },
     )  # fmt: skip
 
