@@ -13,7 +13,7 @@ the onboard library is compiled portable (no FMA). The two builds stop
 their iterations at slightly different points (the rotor QP's collective
 thrust, curvature 2 lambda = 2e-6, differed by 2e-4 N before the polish), so
 agreement to 1e-8 rests on the solution polish of both implementations
-(`hopopt.hfa.allocation.polish_qp`, `polish_qp` in hfa_runtime.cpp): each
+(`hopopt.hfa.polish.polish_qp`, `polish_qp` in hfa_runtime.cpp): each
 returns the exact optimum on the identified active set, a deterministic
 function of the QP data, which are bit-identical (generated code, no FMA).
 """

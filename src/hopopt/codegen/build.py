@@ -17,7 +17,7 @@ Why these flags: ProxSuite's dense headers need C++17; `-DNDEBUG` drops
 Eigen's and ProxSuite's debug asserts; `-ffp-contract=off` forbids fused
 multiply-adds, so the generated code computes bit for bit what CasADi's own
 evaluator (the Python controller) computes. With the active-set polish on
-both sides (`hopopt.hfa.allocation.polish_qp` and its C++ mirror) the step
+both sides (`hopopt.hfa.polish.polish_qp` and its C++ mirror) the step
 then matches the Python controller on any ProxSuite build to rounding
 (about 1e-13); `native=True` adds `-march=native` (wider Eigen vectors:
 faster on this CPU, not portable).

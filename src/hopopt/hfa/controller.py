@@ -50,7 +50,7 @@ propeller QP (dt = 0 if failed) and `hfa_propeller_output(dt, R)`. QPs:
 ProxSuite dense, n = 2 / 3 variables, N + 3 / 4 inequality rows, eps_abs
 1e-9, eps_rel 0, warm start from the previous result (ProxSuite's own
 iterate), cold start (no initial guess) after a reset or a failure; every
-solved QP is then polished (`hfa.allocation.polish_qp`: the exact optimum on
+solved QP is then polished (`hfa.polish.polish_qp`: the exact optimum on
 the identified active set), and a rejected polish keeps ProxSuite's solution
 and sets `polish_failed`.
 

@@ -73,7 +73,7 @@ void copy3(double* dst, const double* src) {
 void zero3(double* dst) { dst[0] = dst[1] = dst[2] = 0.0; }
 
 // ---------------------------------------------------------------------------
-// Solution polishing: hopopt.hfa.allocation.polish_qp / _polish, step for step
+// Solution polishing: hopopt.hfa.polish.polish_qp / _polish, step for step
 // (same working-set rule, candidate order, independence test, drop/add
 // decisions and tolerances; see the Python docstring for the why). Only the
 // arithmetic of the KKT solve differs (Eigen's PartialPivLU here, LAPACK's

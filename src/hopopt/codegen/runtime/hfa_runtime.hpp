@@ -13,7 +13,7 @@
  * see hfa_config.h); both QPs are solved with ProxSuite's dense solver
  * (header-only, C++17) with the Python controller's settings, call sequence
  * and warm-start policy, and each solution is then polished exactly as in
- * Python (hopopt.hfa.allocation.polish_qp: the exact optimum of the
+ * Python (hopopt.hfa.polish.polish_qp: the exact optimum of the
  * equality-constrained QP on the identified active set, a small dense KKT
  * solve). The polish makes the QP solutions a deterministic function of the
  * QP data, which the generated code computes bit for bit, so the step
