@@ -11,7 +11,9 @@ Leg and rotors share one optimization (no hierarchy): the coupled alternative
 the paper's HFA is contrasted with.
 """
 
-from hopopt.mpc.convex import DIAGNOSTIC_KEYS, ConvexMPCController, ConvexSRBMPC, MPCControllerBase, SolverStatus
+from hopopt.mpc.convex import ConvexMPCController, ConvexSRBMPC
+from hopopt.mpc.loop import DIAGNOSTIC_KEYS, MPCControllerBase
+from hopopt.mpc.problem import SolverStatus
 from hopopt.mpc.nmpc import NMPC, NMPCController
 from hopopt.mpc.schedule import ContactSchedule, SchedulePredictor
 from hopopt.mpc.settings import MPCSettings, SettingsError, load_settings, with_overrides

@@ -57,7 +57,8 @@ import numpy as np
 from hopopt.hfa.fsm import Phase
 from hopopt.models import so3
 from hopopt.models.srb import SRBModel
-from hopopt.mpc.convex import NU, MPCControllerBase, MPCPlan, MPCProblem, SolveResult, SolverStatus, friction_polygon
+from hopopt.mpc.loop import MPCControllerBase
+from hopopt.mpc.problem import NU, MPCPlan, MPCProblem, SolveResult, SolverStatus, friction_polygon
 from hopopt.mpc.settings import MPCSettings
 from hopopt.params import Params
 
