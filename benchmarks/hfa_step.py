@@ -14,7 +14,7 @@ Measured (wall clock, `time.perf_counter`):
 * `propeller_qp_us`: the same for the propeller QP;
 * `onboard_step_us`: the generated C/C++ `hfa_step` (`hopopt.codegen`) on
   the same trace, timed inside the library (steady_clock around the whole
-  step, as `step_time_us` reports it) while called through ctypes;
+  step, as `wall_step_time_us` reports it) while called through ctypes;
 * `onboard_replay_step_us` (extra): the same step timed by the standalone
   C++ driver `hfa_replay` (a plain C++ loop over the recorded inputs, no
   Python in between; 3 passes);
@@ -118,7 +118,7 @@ def run_onboard(params, trace, command, n_warm: int, build_dir) -> dict:
         _, out = onboard.step(record)
         elapsed = (time.perf_counter() - start) * 1e6
         if k >= n_warm:
-            inside_us.append(out.step_time_us)
+            inside_us.append(out.wall_step_time_us)
             call_us.append(elapsed)
             if out.stance_qp_status in ran:
                 stance_us.append(out.stance_qp_time_us)

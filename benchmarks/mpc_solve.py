@@ -1,10 +1,14 @@
 """Benchmark: solve time of the MPC baselines per control tick (convex MPC, NMPC full solve, NMPC RTI).
 
 Each baseline runs closed loop on the SRB plant (hopping in place from a small
-tilt, ideal sensing, the default settings of `configs/mpc.toml` with the late
--solve check disabled so that timing cannot change the run), and the wall time
-of every solve is read from its diagnostics (`solve_time_us` on the ticks that
-solved; at 100 Hz that is every fifth 500 Hz tick plus the phase changes).
+tilt, ideal sensing, the default settings of `configs/mpc.toml`, zero
+modeled compute latency and the late-solve check disabled so that timing
+cannot change the run), and the wall time of every solve is read from its
+diagnostics (`wall_solve_time_us` on the ticks that solved; at 100 Hz that is
+every fifth 500 Hz tick plus the phase changes), of every tick from
+`wall_controller_step_us` (the ticks without a solve: `hold_tick_*`). These
+medians and 99th percentiles are the packaged latency models of
+`configs/timing.toml`.
 Printed: the grid (steps per stance / flight, N per starting phase), the
 horizon lengths met, and per baseline the median and 99th percentile of the
 solve time and of the whole `step()` (every tick). With `--json PATH` the
@@ -41,7 +45,8 @@ import numpy as np  # noqa: E402
 from hopopt import params as hopopt_params  # noqa: E402
 from hopopt.mpc import make_controller  # noqa: E402
 from hopopt.mpc.settings import load_settings, with_overrides  # noqa: E402
-from hopopt.sim import simulate  # noqa: E402
+from hopopt.sim import simulate
+from hopopt.timing import ZERO_TIMING  # noqa: E402
 
 SCENARIO = """
 name = "benchmark_hop_in_place"
@@ -70,12 +75,14 @@ VARIANTS = {"convex": "mpc", "nmpc_full": "nmpc_full", "nmpc_rti": "nmpc_rti"}
 
 
 def measure(key: str, params, settings, scenario: Path, duration: float) -> dict:
-    controller = make_controller(VARIANTS[key], params, settings)
+    # Synchronous (zero modeled latency): every plan is used on the tick it was solved, as measured here.
+    controller = make_controller(VARIANTS[key], params, settings, timing=ZERO_TIMING)
     result = simulate(params, str(scenario), controller, plant="srb", duration=duration, progress=False)
     log = result.log
     solved = log["diag_solved_this_tick"] > 0
-    solve_ms = log["diag_solve_time_us"][solved] / 1e3
-    tick_ms = log["controller_step_us"] / 1e3
+    solve_ms = log["diag_wall_solve_time_us"][solved] / 1e3
+    tick_ms = log["wall_controller_step_us"] / 1e3
+    hold_ms = tick_ms[~solved]  # the ticks that only evaluate the held plan: the MPCs' tick latency
     horizon = log["diag_horizon_s"][solved]
     status = log["diag_solver_status"][solved]
     return {
@@ -90,6 +97,8 @@ def measure(key: str, params, settings, scenario: Path, duration: float) -> dict
         "tick_median_ms": float(np.median(tick_ms)),
         "tick_p99_ms": float(np.percentile(tick_ms, 99)),
         "ticks_over_2ms": int(np.sum(tick_ms > 2.0)),
+        "hold_tick_median_ms": float(np.median(hold_ms)),
+        "hold_tick_p99_ms": float(np.percentile(hold_ms, 99)),
         "ticks": int(len(tick_ms)),
         "iterations_median": float(np.median(log["diag_solver_iterations"][solved])),
         "fell": bool(result.fell),
@@ -132,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['horizon_s']:>8.3f} ({r['horizon_min_s']:.3f}-{r['horizon_max_s']:.3f}) {r['iterations_median']:>6.0f}"
               + ("  FELL" if r["fell"] else ""))  # fmt: skip
     targets = {"convex": 2.0, "nmpc_rti": 10.0}
+    print(f"{'':<10} hold ticks (no solve): " + ", ".join(
+        f"{k} {r['hold_tick_median_ms']:.3f} / {r['hold_tick_p99_ms']:.3f} ms" for k, r in results.items()) + " (median / p99)")
     for key, target in targets.items():
         if key in results:
             verdict = "met" if results[key]["median_ms"] <= target else "MISSED"

@@ -46,10 +46,10 @@ def measure(kind: str, scenario: str, runs: int, params, duration: float | None)
     factors, simulated, fell, step_us = [], [], [], []
     for _ in range(runs):
         result = simulate(params, scenario, _controller(kind, params), plant=plant, duration=duration, progress=False)
-        factors.append(float(result.meta["realtime_factor"]))
+        factors.append(float(result.meta["wall_realtime_factor"]))
         simulated.append(float(result.meta["simulated_s"]))
         fell.append(result.meta["fall_time_s"])
-        step_us.append(float(np.median(result.log["controller_step_us"])))
+        step_us.append(float(np.median(result.log["wall_controller_step_us"])))
     return {
         "plant": plant,
         "controller": "onboard twin (C)" if kind == "srb_onboard" else "Python HFA",

@@ -59,7 +59,7 @@ DISCRETE_KEYS = (
     "friction_bound_active", "thrust_bound_active", "moment_saturated", "f_cz_scaled", "fault", "fault_reason", "fallback",
     "polish_failed",
 )
-TIME_KEYS = ("solve_time_us", "stance_qp_time_us", "propeller_qp_time_us", "step_time_us")
+TIME_KEYS = ("wall_solve_time_us", "wall_stance_qp_time_us", "wall_propeller_qp_time_us", "wall_step_time_us")
 
 # --------------------------------------------------------------------------- #
 # Fixtures: the build and the input sequences
@@ -406,7 +406,7 @@ def test_controller_protocol_and_diagnostics(onboard_build, params, hop_events):
     limits = params.robot.limits
     assert np.all(np.abs(actuation.tau_m) <= limits.tau_max) and np.all((actuation.thrusts >= 0) & (actuation.thrusts <= limits.t_max))
     assert isinstance(actuation.diagnostics["phase"], int) and isinstance(actuation.diagnostics["fault_reason"], str)
-    assert actuation.diagnostics["step_time_us"] > 0
+    assert actuation.diagnostics["wall_step_time_us"] > 0
 
 
 def test_constructor_rejects_bad_arguments(onboard_build, params):
@@ -485,9 +485,13 @@ def test_software_in_the_loop_indoor_matches_python_hfa(onboard_build, params):
     from hopopt.hfa import HFAController
     from hopopt.sim import simulate
 
-    python_run = simulate(params, "indoor", HFAController(params), duration=2.0, progress=False)
+    # The same compute timing for both (the packaged models differ: C++ is faster), so that only
+    # the controllers' arithmetic can differ; zero latency, the setting this bound was set in.
+    from hopopt.timing import ZERO_TIMING as timing
+    python_run = simulate(params, "indoor", HFAController(params, timing=timing), duration=2.0, progress=False)
     onboard_run = simulate(
-        params, "indoor", OnboardHFAController(params, build_dir=onboard_build.out_dir), duration=2.0, progress=False
+        params, "indoor", OnboardHFAController(params, build_dir=onboard_build.out_dir, timing=timing), duration=2.0,
+        progress=False,
     )
     for signal in ("p", "v", "R", "omega", "q", "qd"):
         gap = np.max(np.abs(python_run.log[signal] - onboard_run.log[signal]))

@@ -11,7 +11,6 @@ import pytest
 from hopopt.analysis.compare import DEADLINE_US, ROW_KEYS, compare_runs
 from hopopt.hfa.controller import HFAController
 from hopopt.mpc import make_controller
-from hopopt.mpc.settings import load_settings, with_overrides
 from hopopt.sim import simulate
 
 DURATION = 0.7  # s: the drop from the apex, a stance and the start of the next flight
@@ -19,11 +18,10 @@ DURATION = 0.7  # s: the drop from the apex, a stance and the start of the next 
 
 @pytest.fixture(scope="module")
 def runs(params):
-    settings = with_overrides(load_settings(), {"loop.solve_deadline_ms": math.inf})
-    makers = {
+    makers = {  # modeled timing (the packaged latencies): the same rows on any machine
         "hfa": lambda: HFAController(params),
-        "mpc": lambda: make_controller("mpc", params, settings),
-        "nmpc": lambda: make_controller("nmpc", params, settings),
+        "mpc": lambda: make_controller("mpc", params),
+        "nmpc": lambda: make_controller("nmpc", params),
     }
     out = {}
     for name, make in makers.items():
@@ -65,17 +63,26 @@ def test_figures_are_measured_from_the_logs(runs, tmp_path):
         assert row["thrust_impulse_Ns"] == pytest.approx(impulse, rel=1e-9)
         work = np.mean([np.sum(np.clip(log["tau_applied"] * log["qd"], 0, None)) * period for log in logs])
         assert row["leg_work_J"] == pytest.approx(work, rel=1e-9)
-        steps = np.concatenate([log["controller_step_us"] for log in logs])
-        assert row["compute_us_median"] == pytest.approx(np.median(steps))
-        assert row["deadline_misses"] == int(np.sum(steps > DEADLINE_US))
+        steps = np.concatenate([log["wall_controller_step_us"] for log in logs])
+        assert row["wall_compute_us_median"] == pytest.approx(np.median(steps))
+        assert row["wall_deadline_misses"] == int(np.sum(steps > DEADLINE_US))
+        latency = np.concatenate([log["compute_latency_s"] for log in logs]) * 1e6
+        assert row["compute_latency_us_p99"] == pytest.approx(np.percentile(latency, 99))
+        assert row["timing_mode"] == "modeled"
+        assert row["fallback_ticks"] == sum(int(np.sum(log["diag_fallback"] > 0)) for log in logs)
         roll = np.degrees(np.concatenate([log["roll"] for log in logs]))
         assert row["roll_rms_deg"] == pytest.approx(math.sqrt(np.mean(roll**2)))
         assert row["roll_range_deg"] == pytest.approx([roll.min(), roll.max()])
         assert row["runs_survived"] == sum(not r.fell for r in results)
         assert row["thrust_impulse_Ns"] > 0 and row["rotor_induced_energy_J"] > 0
-    # The MPCs report their solve times; the HFA has none.
-    assert rows["hfa"]["solve_us_median"] is None
-    assert rows["mpc"]["solve_us_median"] > 0 and rows["nmpc"]["solve_us_median"] > 0
+    # The MPCs report their solve latencies (modeled: the packaged medians); the HFA has no solve stage.
+    from hopopt.timing import load_timing
+
+    assert rows["hfa"]["solve_latency_ms_median"] is None and rows["hfa"]["wall_solve_us_median"] is None
+    for name in ("mpc", "nmpc"):
+        model = load_timing(name).solve
+        assert model.quantile(0.05) * 1e3 < rows[name]["solve_latency_ms_median"] < model.quantile(0.95) * 1e3
+        assert rows[name]["wall_solve_us_median"] > 0
 
 
 def test_compare_refuses_unequal_conditions(runs, tmp_path):

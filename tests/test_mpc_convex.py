@@ -23,6 +23,7 @@ from hopopt.mpc.convex import (
 )
 from hopopt.mpc.settings import MPCSettings, load_settings, with_overrides
 from hopopt.sim import simulate
+from hopopt.timing import ZERO_TIMING
 
 SCENARIO = """
 name = "hop_in_place"
@@ -55,7 +56,7 @@ def _test_settings(**overrides) -> MPCSettings:
 
 @pytest.fixture(scope="module")
 def controller(params):
-    return ConvexMPCController(params, _test_settings())
+    return ConvexMPCController(params, _test_settings(), ZERO_TIMING)  # synchronous: these test the solves, not the timing
 
 
 def stance_estimate(leg, params, offset_xy=(0.0, 0.0), length=None, rpy=(0.0, 0.0, 0.0), v=(0.0, 0.0, -1.5), omega=(0.0, 0.0, 0.0)):
@@ -241,7 +242,7 @@ def test_first_step_satisfies_every_constraint_in_flight(params, controller, z, 
 
 
 def test_failed_and_late_solves_fall_back_and_are_counted(params):
-    # Every solve late (any real solve takes longer than a nanosecond): never applied.
+    # Every solve late (any modeled solve takes longer than a nanosecond): never applied.
     late = ConvexMPCController(params, with_overrides(load_settings(), {"loop.solve_deadline_ms": 1e-6}))
     leg_est = stance_estimate(late.leg, params)
     late.reset(leg_est)
@@ -249,14 +250,14 @@ def test_failed_and_late_solves_fall_back_and_are_counted(params):
         act = late.step(0.002 * k, leg_est, Command())
         assert np.all(np.isfinite(act.tau_m)) and np.all(np.isfinite(act.thrusts))
         assert act.diagnostics["fallback"]
-    assert act.diagnostics["late_solves_total"] == act.diagnostics["solves_total"] >= 2
+    assert act.diagnostics["late_solutions_total"] == act.diagnostics["solves_total"] >= 2
     assert act.diagnostics["fallbacks_total"] == 12
     # Without a previous plan the safe allocation is applied: the HFA vertical law straight up, T_base / 3.
     f_safe = late.planner.vertical_force(float(late._leg_state(leg_est.q, leg_est.R)[4]), leg_est.v[2]).f_cz_des
     np.testing.assert_allclose(act.diagnostics["f_c_cmd"], [0.0, 0.0, f_safe])
     np.testing.assert_allclose(act.thrusts, params.robot.limits.T_base / 3)
     # A failed solve after a good one keeps the previous plan's interval at t.
-    ctrl = ConvexMPCController(params, _test_settings())
+    ctrl = ConvexMPCController(params, _test_settings(), ZERO_TIMING)
     ctrl.reset(leg_est)
     good = ctrl.step(0.0, leg_est, Command())
     plan = ctrl.plan
@@ -293,7 +294,7 @@ def test_hops_in_place_on_the_srb_plant(params, tmp_path):
     """No disturbance, zero command, a 4/-3 deg initial tilt: the MPC hops in place and levels the trunk."""
     path = tmp_path / "hop_in_place.toml"
     path.write_text(SCENARIO)
-    result = simulate(params, str(path), ConvexMPCController(params, _test_settings()), plant="srb", progress=False)
+    result = simulate(params, str(path), ConvexMPCController(params), plant="srb", progress=False)  # modeled timing
     log = result.log
     assert not result.fell, result.meta.get("fall_reason")
     assert len(hop_touchdowns(log)) >= 3
@@ -306,7 +307,14 @@ def test_hops_in_place_on_the_srb_plant(params, tmp_path):
 
     apexes = [log["p_z"][(log["t"] > a) & (log["t"] < b)].max() for a, b in flights(log)]
     assert apexes and all(abs(z - params.hfa.h_des) < 0.03 for z in apexes), apexes
-    assert int(log["diag_fallback"].sum()) == 0
+    # The only fallback ticks are stance ticks right after touchdown while the touchdown
+    # solve is still running (the held plan says flight): the modeled solve latency.
+    fallback = np.flatnonzero(log["diag_fallback"] > 0)
+    assert fallback[0] == 0  # no plan before the first solve arrives: the safe allocation
+    fallback = fallback[1:]
+    assert np.all(log["diag_solve_pending"][fallback - 1] > 0) and np.all(log["phase"][fallback] == 1)
+    assert len(fallback) <= 2 * len(hop_touchdowns(log))
+    assert not log["diag_late_solution"].any() and not log["diag_solver_failed"].any()
     assert np.all(log["diag_solver_status"][log["diag_solved_this_tick"] > 0] == SolverStatus.SOLVED)
 
 
@@ -314,7 +322,7 @@ def test_a_controller_reused_across_runs_gives_identical_runs(params, tmp_path):
     """reset() drops every warm start, so one instance can run several seeds reproducibly (as hopopt compare does)."""
     path = tmp_path / "hop_in_place.toml"
     path.write_text(SCENARIO)
-    ctrl = ConvexMPCController(params, _test_settings())
+    ctrl = ConvexMPCController(params, _test_settings(), ZERO_TIMING)
     first = simulate(params, str(path), ctrl, plant="srb", duration=0.5, progress=False).log
     other = simulate(params, "indoor", ctrl, plant="srb", duration=0.3, progress=False)  # leaves warm starts behind
     assert not other.fell

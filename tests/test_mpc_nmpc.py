@@ -14,6 +14,7 @@ from hopopt.mpc.convex import ConvexSRBMPC, SolverStatus, friction_polygon
 from hopopt.mpc.nmpc import NMPC, NMPCController, R_to_quat, _quat_to_R_np
 from hopopt.mpc.settings import load_settings, with_overrides
 from hopopt.sim import simulate
+from hopopt.timing import ZERO_TIMING
 
 from test_mpc_convex import SCENARIO, flight_estimate, stance_estimate
 
@@ -26,7 +27,7 @@ def _settings(**overrides):
 
 @pytest.fixture(scope="module")
 def rti(params):
-    return NMPCController(params, _settings(), mode="rti")
+    return NMPCController(params, _settings(), mode="rti", timing=ZERO_TIMING)
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +142,7 @@ def test_repeated_real_time_iterations_converge_to_the_full_solution(params, rti
 def test_rti_hops_in_place_on_the_srb_plant(params, tmp_path):
     path = tmp_path / "hop_in_place.toml"
     path.write_text(SCENARIO)
-    controller = NMPCController(params, _settings(), mode="rti")
+    controller = NMPCController(params, _settings(), mode="rti", timing=ZERO_TIMING)
     result = simulate(params, str(path), controller, plant="srb", duration=1.5, progress=False)
     log = result.log
     assert not result.fell, result.meta.get("fall_reason")
@@ -161,7 +162,7 @@ def test_bad_mode_is_rejected(params):
 
 def test_a_failed_qp_inside_the_rti_step_is_caught_and_falls_back(params):
     """sqpmethod reports its iteration limit either way; a QP stopped after one iteration must not be applied."""
-    ctrl = NMPCController(params, _settings(**{"nmpc.rti.qp_max_iter": 1}), mode="rti")
+    ctrl = NMPCController(params, _settings(**{"nmpc.rti.qp_max_iter": 1}), mode="rti", timing=ZERO_TIMING)
     est = stance_estimate(ctrl.leg, params, rpy=(0.05, 0.0, 0.0), omega=(0.5, 0.0, 0.0))
     ctrl.reset(est)
     act = ctrl.step(0.0, est, Command())

@@ -14,6 +14,7 @@ from hopopt.analysis.run_figures import save_run
 from hopopt.hfa import HFAController
 from hopopt.interface import Actuation
 from hopopt.sim import ControllerOff, RunLog, simulate
+from hopopt.timing import ZERO_TIMING
 from hopopt.sim.sensing import PRESETS, LatencyModel, SensingPreset
 
 FLOOR = '[[terrain]]\nname = "floor"\nlaw = "rigid"\nmu = 0.8\n'
@@ -77,7 +78,7 @@ def _hop_scenario(tmp_path, duration=1.2):
 
 def _comparable(log):
     # Wall-clock timings are the only signals allowed to differ between identical runs.
-    return {name: log[name] for name in log.names if not (name == "controller_step_us" or name.endswith("time_us"))}
+    return {name: log[name] for name in log.reproducible_names}
 
 
 def test_same_seed_same_log_different_seed_differs(params, tmp_path):
@@ -92,10 +93,15 @@ def test_same_seed_same_log_different_seed_differs(params, tmp_path):
     assert [(e.t, e.name) for e in a.events] == [(e.t, e.name) for e in b.events]
     assert not np.array_equal(a["est_omega"], c["est_omega"])
     assert not np.array_equal(a["delay_s"], c["delay_s"])
-    # Ideal sensing has no randomness at all: the seed does not matter.
-    d = simulate(params, path, HFAController(params), sensing="ideal", seed=1, progress=False).log
-    e = simulate(params, path, HFAController(params), sensing="ideal", seed=2, progress=False).log
+    # Ideal sensing and zero compute latency have no randomness at all: the seed does not matter.
+    d = simulate(params, path, HFAController(params, timing=ZERO_TIMING), sensing="ideal", seed=1, progress=False).log
+    e = simulate(params, path, HFAController(params, timing=ZERO_TIMING), sensing="ideal", seed=2, progress=False).log
     assert np.array_equal(d["p"], e["p"])
+    # The modeled compute latency is the seed's only randomness under ideal sensing.
+    f = simulate(params, path, HFAController(params), sensing="ideal", seed=1, progress=False).log
+    g = simulate(params, path, HFAController(params), sensing="ideal", seed=2, progress=False).log
+    assert not np.array_equal(f["compute_latency_s"], g["compute_latency_s"])
+    assert np.array_equal(f["delay_s"], f["compute_latency_s"])
 
 
 def test_kinematic_estimator_without_noise(params, tmp_path):
@@ -163,7 +169,9 @@ def test_summary_and_figures(params, tmp_path):
     assert 0.5 < summary["apex_height_mean_m"] < 0.9
     assert summary["fell"] is False and summary["fall_time_s"] is None
     assert summary["events"]["touchdown"] == len(log.events_named("touchdown"))
-    assert summary["controller_step_us"]["median"] > 0
+    assert summary["timing_mode"] == "modeled"
+    assert summary["compute_latency_ms"]["median"] == pytest.approx(1e3 * np.median(log["compute_latency_s"]))
+    assert summary["fallback_ticks"] == summary["solver_failures"] == summary["late_ticks"] == 0
     for path in (outputs.figures.png, outputs.figures.pdf):
         assert path.stat().st_size > 10_000
     assert outputs.log.is_file()

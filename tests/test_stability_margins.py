@@ -16,6 +16,7 @@ import hopopt.analysis.stability.margins as M
 import hopopt.analysis.stability.vertical as VL
 from hopopt import params as params_module
 from hopopt.hfa import HFAController
+from hopopt.timing import ZERO_TIMING  # the loop models carry the link delay, not a compute latency
 from hopopt.sim import simulate
 from hopopt.sim.sensing import SensingPreset
 
@@ -189,7 +190,7 @@ def test_flight_roll_step_in_the_simulator_decays_at_the_dominant_pole(params, t
     sensing = "ideal"
     if latency is not None:  # p99 = mean: the log-normal collapses to a constant delay
         sensing = SensingPreset("constant_latency", False, True, latency_mean=latency, latency_p99=latency)
-    log = simulate(changed, str(scenario), HFAController(changed), sensing=sensing, progress=False).log
+    log = simulate(changed, str(scenario), HFAController(changed, timing=ZERO_TIMING), sensing=sensing, progress=False).log
     assert not log["in_contact"].any() and not np.any(log["diag_thrust_bound_active"])
     t, roll = log["t"], log["roll"]
     roll0 = math.radians(0.3)
@@ -217,7 +218,7 @@ def test_flight_limit_cycle_in_the_simulator_matches_the_describing_function(par
         .replace("apex_height_m = 3.0", "apex_height_m = 10.0")
         .replace("rpy_deg = [0.3, 0.0, 0.0]", "rpy_deg = [2.0, 0.0, 0.0]")
     )  # fmt: skip
-    log = simulate(moment, str(scenario), HFAController(moment), sensing="realistic", progress=False).log
+    log = simulate(moment, str(scenario), HFAController(moment, timing=ZERO_TIMING), sensing="realistic", progress=False).log
     assert not log["in_contact"].any()
     cycle = M.margins(M.loop_model(moment, "flight", "roll")).limit_cycle
     settled = log["t"] > 0.6

@@ -32,10 +32,12 @@ from hopopt.analysis.stability.orbit import (
     to_reduced,
 )
 from hopopt.experiment import make_controller
+from hopopt.timing import ZERO_TIMING
 from hopopt.sim import simulate
 from hopopt.sim.integrator import IntegratorSettings
 
-HFA = functools.partial(make_controller, "hfa")
+# Zero compute latency: the orbit analysis' setting (HopSimulator applies none).
+HFA = functools.partial(make_controller, "hfa", timing=ZERO_TIMING)
 IN_PLACE = (
     'name = "in_place"\nduration_s = 0.6\nseed = 0\nsensing = "ideal"\n'
     "[initial]\nposition_xy_m = [0.0, 0.0]\nvelocity_mps = [0.0, 0.0, 0.0]\nrpy_deg = [0.0, 0.0, 0.0]\n"

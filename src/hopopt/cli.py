@@ -71,6 +71,7 @@ def _run(args) -> int:
         seed=args.seed,
         duration=args.duration,
         propellers_enabled=not args.no_propellers,
+        timing=args.timing,
     )
     out = Path(args.out or f"runs/{Path(args.scenario).stem}_{args.controller}_{args.plant}")
     outputs = run(request, load(args.config), out, progress=not args.no_progress)
@@ -80,9 +81,26 @@ def _run(args) -> int:
     print(f"  {s['duration_s']:.2f} s simulated, {s['hops']} hops, {fell}")
     print(f"  roll {s['roll_range_deg'][0]:+.1f}..{s['roll_range_deg'][1]:+.1f} deg (std {s['roll_std_deg']:.1f}), "
           f"pitch {s['pitch_range_deg'][0]:+.1f}..{s['pitch_range_deg'][1]:+.1f} deg (std {s['pitch_std_deg']:.1f})")
-    print(f"  peak compression {s['peak_compression_mm']:.1f} mm, realtime factor {s['realtime_factor']:.1f}x")
+    latency = s["compute_latency_ms"]
+    print(f"  peak compression {s['peak_compression_mm']:.1f} mm; {s['timing_mode']} timing, tick latency "
+          f"{latency['median']:.3f} ms median ({latency['p99']:.3f} p99); wall realtime factor {s['wall_realtime_factor']:.1f}x")
+    _warn_fallbacks(s)
     print(f"wrote {out}/ (log.npz, summary.json, params.json, figures)")
     return 0
+
+
+FALLBACK_WARNING_FRACTION = 0.01
+
+
+def _warn_fallbacks(summary: dict) -> None:
+    """One warning line when more than 1 % of the ticks ran a fallback (the run measured the fallback, not the controller)."""
+    if summary["fallback_fraction"] > FALLBACK_WARNING_FRACTION:
+        print(
+            f"warning: {summary['controller']}: {summary['fallback_ticks']} of the ticks "
+            f"({100 * summary['fallback_fraction']:.1f} %) ran a fallback ({summary['solver_failures']} solver failures, "
+            f"{summary['late_solutions']} late solutions, {summary['late_ticks']} late ticks; {summary['timing_mode']} timing)",
+            file=sys.stderr,
+        )
 
 
 def _compare(args) -> int:
@@ -92,7 +110,7 @@ def _compare(args) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     out = Path(args.out or f"runs/compare_{Path(args.scenario).stem}_{args.plant}")
     rows = compare(args.scenario, controllers, load(args.config), out, plant=args.plant, sensing=args.sensing,
-                   seeds=parse_seeds(args.seeds), duration=args.duration, progress=not args.no_progress)
+                   seeds=parse_seeds(args.seeds), duration=args.duration, progress=not args.no_progress, timing=args.timing)
     print((out / "compare.md").read_text())
     print(f"wrote {out}/ (compare.json, compare.md, figures) with {len(rows)} rows")
     return 0
@@ -125,10 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
     report.set_defaults(func=_leg_report)
 
     from hopopt.experiment import CONTROLLERS, PLANTS, SENSING
+    from hopopt.timing import TIMING_MODES
 
     p_run = sub.add_parser("run", help="run a scenario closed loop and write log, summary and figures")
     p_run.add_argument("scenario", help="packaged scenario (indoor, outdoor, push, slope) or a TOML path")
-    p_run.add_argument("--controller", default="hfa", choices=CONTROLLERS)
+    p_run.add_argument("--controller", default="hfa", metavar="NAME",
+                       help=f"{', '.join(CONTROLLERS)} or package.module:factory (default: hfa)")
     p_run.add_argument("--plant", default="srb", choices=PLANTS)
     p_run.add_argument("--sensing", default=None, choices=SENSING, help="default: the scenario's preset")
     p_run.add_argument("--seed", type=int, default=None, help="default: the scenario's seed")
@@ -136,6 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--out", default=None, help="output folder (default: runs/SCENARIO_CONTROLLER_PLANT)")
     p_run.add_argument("--no-propellers", action="store_true", help="rotors at zero thrust, controller leg-only")
     p_run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p_run.add_argument("--timing", default=None, choices=TIMING_MODES,
+                       help="compute latencies: modeled (seeded, the default) or wallclock (measured on this machine)")
     p_run.add_argument("--config", default=None, help="parameter file (default: packaged)")
     p_run.set_defaults(func=_run)
 
@@ -148,6 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
     p_cmp.add_argument("--out", default=None, help="output folder (default: runs/compare_SCENARIO_PLANT)")
     p_cmp.add_argument("--no-progress", action="store_true")
+    p_cmp.add_argument("--timing", default=None, choices=TIMING_MODES, help="modeled (default) or wallclock")
     p_cmp.add_argument("--config", default=None, help="parameter file (default: packaged)")
     p_cmp.set_defaults(func=_compare)
 
@@ -158,8 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
     p_gen.set_defaults(func=_codegen)
 
     from hopopt.cli_stability import add_parser as add_stability
+    from hopopt.cli_sweep import add_parser as add_sweep
 
     add_stability(sub)
+    add_sweep(sub)
     return parser
 
 

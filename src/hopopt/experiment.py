@@ -16,25 +16,142 @@ from hopopt.params import Params
 CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "nmpc", "nmpc-full")  # "nmpc" runs one SQP step per solve (RTI)
 PLANTS = ("srb", "multibody")
 SENSING = ("ideal", "realistic")
+TIMING_PREFIX = "timing."
 
 
-def make_controller(name: str, params: Params, propellers_enabled: bool = True) -> Controller:
-    """A fresh controller by name (see `CONTROLLERS`); each owns its own workspace."""
+def _is_import_path(name: str) -> bool:
+    module, sep, attr = name.partition(":")
+    return bool(sep) and all(part.isidentifier() for part in module.split(".")) and attr.isidentifier()
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A controller by name, with settings overrides: picklable, checked before anything runs, called with `Params`.
+
+    name: a built-in controller (`CONTROLLERS`) or an import path
+    `package.module:factory` naming a callable that takes `Params` and returns
+    an object with the `Controller` protocol (rate_hz, reset, step; a
+    `timing` attribute for its compute latency, see `hopopt.timing`, else
+    zero). overrides: `(dotted_path, value)` pairs: `timing.<key>` for the
+    built-ins' timing models (`timing.mode`, `timing.solve.median_ms`, ...),
+    and for the MPC baselines any `configs/mpc.toml` field
+    (`loop.solve_rate_hz`). propellers_enabled=False builds the HFA leg-only.
+    `check()` raises ValueError naming the bad key or the bad import path.
+    """
+
+    name: str
+    overrides: tuple = ()
+    propellers_enabled: bool = True
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"controller must be a name or package.module:factory (got {self.name!r})")
+        if self.name not in CONTROLLERS and not _is_import_path(self.name):
+            raise ValueError(
+                f"unknown controller {self.name!r}; choose one of {', '.join(CONTROLLERS)} or give an import path package.module:factory"
+            )
+        items = tuple(self.overrides.items()) if isinstance(self.overrides, dict) else tuple(self.overrides)
+        for item in items:
+            if not (isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str)):
+                raise ValueError(f"controller overrides must be (dotted_path, value) pairs (got {item!r})")
+        object.__setattr__(self, "overrides", items)
+        if not self.propellers_enabled and self.name in ("mpc", "nmpc", "nmpc-full"):
+            raise ValueError(f"--no-propellers is only supported by the HFA controllers (got {self.name!r})")
+
+    @property
+    def builtin(self) -> bool:
+        return self.name in CONTROLLERS
+
+    def _split(self) -> tuple[dict, dict]:
+        timing = {k[len(TIMING_PREFIX):]: v for k, v in self.overrides if k.startswith(TIMING_PREFIX)}
+        settings = {k: v for k, v in self.overrides if not k.startswith(TIMING_PREFIX)}
+        return timing, settings
+
+    def timing(self):
+        """The built-in controller's `ComputeTiming` with the timing overrides applied (None for an import path)."""
+        if not self.builtin:
+            return None
+        from hopopt.timing import TimingError, load_timing
+
+        timing_values, _ = self._split()
+        try:
+            return load_timing(self.name).with_values(timing_values)
+        except TimingError as err:
+            raise ValueError(f"controller {self.name}: {err}") from None
+
+    def settings(self):
+        """The MPC baselines' `MPCSettings` with the overrides applied (None for the others)."""
+        _, values = self._split()
+        if self.name not in ("mpc", "nmpc", "nmpc-full"):
+            if values:
+                key = next(iter(values))
+                what = "the HFA's settings are parameters (hfa.* paths of the parameter file)" if self.builtin else "an imported controller takes only Params"
+                raise ValueError(f"controller {self.name}: {key}: unknown setting; {what}")
+            return None
+        from hopopt.mpc import load_settings, with_overrides
+
+        return with_overrides(load_settings(), values) if values else load_settings()
+
+    def factory(self):
+        """The imported factory (import paths only), checked to be callable."""
+        import importlib
+
+        module_name, _, attr = self.name.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as err:
+            raise ValueError(f"controller {self.name}: cannot import {module_name!r} ({err})") from None
+        factory = getattr(module, attr, None)
+        if factory is None:
+            raise ValueError(f"controller {self.name}: module {module_name!r} has no attribute {attr!r}")
+        if not callable(factory):
+            raise ValueError(f"controller {self.name}: {attr!r} is not callable (a factory taking Params is expected)")
+        return factory
+
+    def check(self) -> None:
+        """Validate the name, the import path and every override without building the controller."""
+        if self.builtin:
+            self.timing()
+            self.settings()
+        else:
+            self.settings()
+            self.factory()
+
+    def __call__(self, params: Params) -> Controller:
+        if self.builtin:
+            return make_controller(self.name, params, self.propellers_enabled, settings=self.settings(), timing=self.timing())
+        controller = self.factory()(params)
+        if not isinstance(controller, Controller):
+            raise ValueError(
+                f"controller {self.name}: the factory returned a {type(controller).__name__}, "
+                "not a Controller (it needs rate_hz, reset(estimate) and step(t, estimate, command))"
+            )
+        return controller
+
+
+def make_controller(name: str, params: Params, propellers_enabled: bool = True, settings=None, timing=None) -> Controller:
+    """A fresh built-in controller by name (see `CONTROLLERS`); each owns its own workspace.
+
+    settings: `MPCSettings` of the MPC baselines (default: the packaged);
+    timing: its `hopopt.timing.ComputeTiming` (default: its entry of `configs/timing.toml`).
+    """
     if name == "hfa":
         from hopopt.hfa import HFAController
 
-        return HFAController(params, propellers_enabled=propellers_enabled)
+        return HFAController(params, propellers_enabled=propellers_enabled, timing=timing)
     if name == "hfa-onboard":
         from hopopt.codegen.onboard import OnboardHFAController
 
-        return OnboardHFAController(params, propellers_enabled=propellers_enabled)
+        return OnboardHFAController(params, propellers_enabled=propellers_enabled, timing=timing)
     if name in ("mpc", "nmpc", "nmpc-full"):
         if not propellers_enabled:
             raise ValueError(f"--no-propellers is only supported by the HFA controllers (got {name!r})")
         from hopopt.mpc import make_controller as make_baseline
 
-        return make_baseline(name.replace("-", "_"), params)
-    raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+        return make_baseline(name.replace("-", "_"), params, settings, timing)
+    if _is_import_path(str(name)):
+        return ControllerSpec(name)(params)
+    raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)} or give package.module:factory")
 
 
 STABILITY_CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "nmpc")  # what the orbit analysis can use
@@ -44,31 +161,43 @@ STABILITY_CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "nmpc")  # what the orbit 
 class ControllerFactory:
     """A picklable `Callable[[Params], Controller]` by name, for the stability analysis and its maps.
 
-    The MPC baselines decide from the wall clock whether a solve was late
-    (`loop.solve_deadline_ms`); a return map has to be a function of the
-    state, so here the deadline is off (every solve is applied) unless
-    `wallclock_deadlines` is set.
+    A return map has to be a function of the state, so the built-in
+    controllers get `hopopt.timing.ZERO_TIMING` (no compute latency: every
+    plan is used on the tick it was solved from, no solve is late) unless
+    `wallclock_deadlines` is set (then the MPCs' solve latencies are measured,
+    as `timing = "wallclock"`). An import path `package.module:factory` is
+    built as given.
     """
 
     name: str
     wallclock_deadlines: bool = False
 
     def __post_init__(self):
-        if self.name not in STABILITY_CONTROLLERS:
-            raise ValueError(f"controller {self.name!r} cannot be used by the stability analysis; choose one of {', '.join(STABILITY_CONTROLLERS)}")
+        if self.name not in STABILITY_CONTROLLERS and not _is_import_path(self.name):
+            raise ValueError(
+                f"controller {self.name!r} cannot be used by the stability analysis; choose one of "
+                f"{', '.join(STABILITY_CONTROLLERS)} or give an import path package.module:factory"
+            )
 
     def __call__(self, params: Params) -> Controller:
-        if self.name in ("mpc", "nmpc") and not self.wallclock_deadlines:
-            from hopopt.mpc import load_settings, make_controller as make_baseline, with_overrides
+        if self.name not in STABILITY_CONTROLLERS:
+            return ControllerSpec(self.name)(params)
+        from hopopt.timing import ZERO_TIMING, load_timing
 
-            settings = with_overrides(load_settings(), {"loop.solve_deadline_ms": float("inf")})
-            return make_baseline(self.name, params, settings)
-        return make_controller(self.name, params)
+        timing = ZERO_TIMING
+        if self.wallclock_deadlines:
+            timing = load_timing(self.name).with_values({"mode": "wallclock"})
+        return make_controller(self.name, params, timing=timing)
 
 
 @dataclass(frozen=True)
 class RunRequest:
-    """One closed-loop run: scenario name or path, controller, plant, sensing, seed, duration (s)."""
+    """One closed-loop run: scenario name or path, controller, plant, sensing, seed, duration (s), timing mode.
+
+    controller: a built-in name or `package.module:factory` (`ControllerSpec`);
+    timing: None (the controller's timing model, "modeled" for the built-ins),
+    "modeled" or "wallclock" (`hopopt.timing`).
+    """
 
     scenario: str
     controller: str = "hfa"
@@ -77,10 +206,14 @@ class RunRequest:
     seed: int | None = None  # None: the scenario's seed
     duration: float | None = None  # None: the scenario's duration
     propellers_enabled: bool = True
+    timing: str | None = None
 
     def __post_init__(self):
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {CONTROLLERS} (got {self.controller!r})")
+        ControllerSpec(self.controller, propellers_enabled=self.propellers_enabled)  # raises naming the controller
+        from hopopt.timing import TIMING_MODES
+
+        if self.timing is not None and self.timing not in TIMING_MODES:
+            raise ValueError(f"timing must be one of {', '.join(TIMING_MODES)} (got {self.timing!r})")
         if self.plant not in PLANTS:
             raise ValueError(f"plant must be one of {PLANTS} (got {self.plant!r})")
         if self.sensing is not None and self.sensing not in SENSING:
@@ -95,7 +228,9 @@ def simulate_request(request: RunRequest, params: Params, progress: bool = True)
     """Run one request and return the simulator's `SimResult`."""
     from hopopt.sim import simulate
 
-    controller = make_controller(request.controller, params, request.propellers_enabled)
+    spec = ControllerSpec(request.controller, propellers_enabled=request.propellers_enabled)
+    spec.check()
+    controller = spec(params)
     result = simulate(
         params,
         request.scenario,
@@ -106,6 +241,7 @@ def simulate_request(request: RunRequest, params: Params, progress: bool = True)
         duration=request.duration,
         progress=progress,
         propellers_enabled=request.propellers_enabled,
+        timing=request.timing,
     )
     # The simulator records the class; runs are named by the CLI's controller name.
     for meta in (result.meta, result.log.meta):
@@ -166,20 +302,20 @@ def compare(
     seeds: list[int] = (0,),
     duration: float | None = None,
     progress: bool = True,
+    timing: str | None = None,
 ) -> list[dict]:
-    """Run every controller on identical scenario, plant, sensing and seeds; write compare.json/.md and figures."""
+    """Run every controller on identical scenario, plant, sensing, seeds and timing mode; write compare.json/.md and figures."""
     from hopopt.analysis.compare import compare_runs
 
     if not controllers:
         raise ValueError("controllers must name at least one controller")
     for name in controllers:
-        if name not in CONTROLLERS:
-            raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+        ControllerSpec(name).check()  # every name and import path before the first run
     results: dict[str, list] = {}
     for name in controllers:
         results[name] = []
         for seed in seeds:
-            request = RunRequest(scenario, name, plant, sensing=sensing, seed=seed, duration=duration)
+            request = RunRequest(scenario, name, plant, sensing=sensing, seed=seed, duration=duration, timing=timing)
             if progress:
                 print(f"== {name}, seed {seed}", flush=True)
             results[name].append(simulate_request(request, params, progress=progress))

@@ -29,13 +29,21 @@ motion, the controller's own wall-clock time for the compute figures):
   runs divided by the number of runs (per run);
 * `leg_work_J`: integral of sum_i max(tau_i qd_i, 0) dt, positive mechanical
   work of the hip motors (applied torque, true joint rate), per run;
-* `compute_us_median`, `compute_us_p99`: wall time of `controller.step` over
-  every tick; `deadline_misses` (ticks above the paper's 2 ms period,
-  `DEADLINE_US`) and `deadline_miss_fraction`;
-* `solve_us_median`, `solve_us_p99`: the MPCs' own solve times on the ticks
-  they solved (`diag_solve_time_us` where `diag_solved_this_tick`), None for
-  a controller without them;
-* `fallbacks`: ticks whose diagnostics flag a fallback, over all runs.
+* `timing_mode`: the runs' timing mode (`hopopt.timing`; "mixed" if they differ);
+* `compute_latency_us_median`, `compute_latency_us_p99`: the tick latency the
+  loop used (modeled, or measured in wallclock mode) over every tick;
+  `late_ticks` (actuations dropped for arriving at or after the next tick);
+* `solve_latency_ms_median`, `solve_latency_ms_p99`: the MPCs' solve
+  latencies (`diag_solve_latency_s` where `diag_solved_this_tick`), None for
+  a controller without a solve stage; `late_solutions` (solves abandoned at
+  their deadline) and `solver_failures` (as `hopopt.analysis.metrics`);
+* `fallback_ticks`: ticks that ran a fallback (as `hopopt.analysis.metrics`),
+  over all runs;
+* measured on the machine that ran the comparison (`wall_` prefix; not used
+  by the loop in modeled mode): `wall_compute_us_median`,
+  `wall_compute_us_p99` (wall time of `controller.step`),
+  `wall_deadline_misses` (ticks above the paper's 2 ms period,
+  `DEADLINE_US`), `wall_solve_us_median`, `wall_solve_us_p99`.
 """
 
 from __future__ import annotations
@@ -48,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hopopt.analysis.metrics import hop_touchdowns
+from hopopt.analysis.metrics import hop_touchdowns, timing_counts
 from hopopt.sim.log import RunLog
 
 __all__ = ["compare_runs", "ROW_KEYS", "DEADLINE_US", "row_for_runs", "markdown_table"]
@@ -60,8 +68,10 @@ ROW_KEYS = (
     "controller", "runs", "runs_survived", "hops", "hops_per_run",
     "roll_range_deg", "pitch_range_deg", "roll_rms_deg", "pitch_rms_deg", "vel_rmse_mps",
     "peak_compression_mm", "thrust_impulse_Ns", "rotor_induced_energy_J", "leg_work_J",
-    "compute_us_median", "compute_us_p99", "deadline_misses", "deadline_miss_fraction",
-    "solve_us_median", "solve_us_p99", "fallbacks", "fall_reasons", "scenario", "plant", "sensing", "seeds",
+    "timing_mode", "compute_latency_us_median", "compute_latency_us_p99", "late_ticks",
+    "solve_latency_ms_median", "solve_latency_ms_p99", "late_solutions", "solver_failures", "fallback_ticks",
+    "wall_compute_us_median", "wall_compute_us_p99", "wall_deadline_misses", "wall_solve_us_median", "wall_solve_us_p99",
+    "fall_reasons", "scenario", "plant", "sensing", "seeds",
 )  # fmt: skip
 
 
@@ -94,8 +104,10 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
     if not logs:
         raise ValueError(f"controller {name!r}: no runs")
     disk_area = math.pi * rotor_radius_m**2
-    roll_all, pitch_all, verr_all, step_all, solve_all = [], [], [], [], []
-    hops = survived = fallbacks = 0
+    roll_all, pitch_all, verr_all, step_all, solve_all, latency_all, solve_latency_all = [], [], [], [], [], [], []
+    hops = survived = 0
+    counts = {"late_ticks": 0, "late_solutions": 0, "solver_failures": 0, "fallback_ticks": 0}
+    modes = set()
     compression = -math.inf
     thrust_impulse = induced = leg_work = 0.0
     roll_min = pitch_min = math.inf
@@ -113,10 +125,16 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
             roll_min, roll_max = min(roll_min, roll.min()), max(roll_max, roll.max())
             pitch_min, pitch_max = min(pitch_min, pitch.min()), max(pitch_max, pitch.max())
         verr_all.append(np.linalg.norm(log["v"][:, 0:2] - log["cmd_v_xy"], axis=1))
-        step_all.append(log["controller_step_us"])
-        if "diag_solve_time_us" in log and "diag_solved_this_tick" in log:
+        step_all.append(log["wall_controller_step_us"])
+        latency_all.append(log["compute_latency_s"] * 1e6)
+        if "diag_solve_latency_s" in log and "diag_solved_this_tick" in log:
             solved = log["diag_solved_this_tick"] > 0
-            solve_all.append(log["diag_solve_time_us"][solved])
+            solve_latency_all.append(log["diag_solve_latency_s"][solved] * 1e3)
+            solve_all.append(log["diag_wall_solve_time_us"][solved])
+        run_counts = timing_counts(log)
+        for key in counts:
+            counts[key] += run_counts[key]
+        modes.add(meta.get("timing_mode"))
         fell = bool(meta.get("fell", False))
         survived += not fell
         if fell:
@@ -130,14 +148,14 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
         induced += _integral(t, (thrust**1.5).sum(axis=1) / math.sqrt(2.0 * AIR_DENSITY * disk_area))
         power = log["tau_applied"] * log["qd"]
         leg_work += _integral(t, np.clip(power, 0.0, None).sum(axis=1))
-        if "diag_fallback" in log:
-            fallbacks += int(np.sum(log["diag_fallback"] > 0))
     n = len(logs)
     roll_cat = np.concatenate(roll_all)
     pitch_cat = np.concatenate(pitch_all)
     verr = np.concatenate(verr_all)
     steps = np.concatenate(step_all)
     solves = np.concatenate(solve_all) if solve_all else np.zeros(0)
+    latency = np.concatenate(latency_all)
+    solve_latency = np.concatenate(solve_latency_all) if solve_latency_all else np.zeros(0)
     misses = int(np.sum(steps > DEADLINE_US))
     first = logs[0].meta
     return {
@@ -156,19 +174,30 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
         "rotor_induced_energy_J": induced / n,
         "rotor_radius_m": rotor_radius_m,
         "leg_work_J": leg_work / n,
-        "compute_us_median": float(np.median(steps)) if steps.size else None,
-        "compute_us_p99": float(np.percentile(steps, 99)) if steps.size else None,
-        "deadline_misses": misses,
-        "deadline_miss_fraction": misses / steps.size if steps.size else None,
-        "solve_us_median": float(np.median(solves)) if solves.size else None,
-        "solve_us_p99": float(np.percentile(solves, 99)) if solves.size else None,
-        "fallbacks": fallbacks,
+        "timing_mode": modes.pop() if len(modes) == 1 else "mixed",
+        "compute_latency_us_median": _quantile(latency, 50),
+        "compute_latency_us_p99": _quantile(latency, 99),
+        "late_ticks": counts["late_ticks"],
+        "solve_latency_ms_median": _quantile(solve_latency, 50),
+        "solve_latency_ms_p99": _quantile(solve_latency, 99),
+        "late_solutions": counts["late_solutions"],
+        "solver_failures": counts["solver_failures"],
+        "fallback_ticks": counts["fallback_ticks"],
+        "wall_compute_us_median": _quantile(steps, 50),
+        "wall_compute_us_p99": _quantile(steps, 99),
+        "wall_deadline_misses": misses,
+        "wall_solve_us_median": _quantile(solves, 50),
+        "wall_solve_us_p99": _quantile(solves, 99),
         "fall_reasons": reasons,
         "scenario": first.get("scenario"),
         "plant": first.get("plant"),
         "sensing": first.get("sensing"),
         "seeds": [log.meta.get("seed") for log in logs],
     }
+
+
+def _quantile(values: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(values, q)) if values.size else None
 
 
 def _fmt(value, digits: int = 2) -> str:
@@ -189,9 +218,11 @@ def markdown_table(rows: list[dict]) -> str:
         ("pitch range (deg)", "pitch_range_deg", 1), ("pitch RMS (deg)", "pitch_rms_deg", 2),
         ("vel RMSE (m/s)", "vel_rmse_mps", 3), ("peak compr. (mm)", "peak_compression_mm", 1),
         ("thrust impulse / run (N s)", "thrust_impulse_Ns", 1), ("rotor induced energy / run (J)", "rotor_induced_energy_J", 1),
-        ("leg work / run (J)", "leg_work_J", 1), ("compute median (us)", "compute_us_median", 0),
-        ("compute p99 (us)", "compute_us_p99", 0), ("misses > 2 ms", "deadline_misses", 0),
-        ("solve median (us)", "solve_us_median", 0), ("solve p99 (us)", "solve_us_p99", 0), ("fallbacks", "fallbacks", 0),
+        ("leg work / run (J)", "leg_work_J", 1), ("tick latency median (us)", "compute_latency_us_median", 0),
+        ("tick latency p99 (us)", "compute_latency_us_p99", 0), ("solve latency median (ms)", "solve_latency_ms_median", 2),
+        ("solve latency p99 (ms)", "solve_latency_ms_p99", 2), ("late solutions", "late_solutions", 0),
+        ("solver failures", "solver_failures", 0), ("fallback ticks", "fallback_ticks", 0), ("timing", "timing_mode", 0),
+        ("wall compute median (us)", "wall_compute_us_median", 0),
     ]  # fmt: skip
     lines = ["| " + " | ".join(c[0] for c in columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:

@@ -15,10 +15,24 @@ Every number is computed from the plant's true state and events in the log
   above the ground under the foot;
 * `hop_period_mean_s`: mean time between successive hops' touchdowns;
 * `vel_rmse_mps`: RMS of v - v_des in x and y over every tick;
-* `controller_step_us`: median and 99th percentile of the wall time of
-  `controller.step`;
-* `qp_fallbacks`: ticks whose diagnostics flag a fallback (`diag_fallback`);
+* `timing_mode`: "modeled" (compute latencies drawn from the run's seed) or
+  "wallclock" (measured on the machine that ran it; `hopopt.timing`);
+* `compute_latency_ms`: median and 99th percentile of the tick latency the
+  loop used (modeled, or measured in wallclock mode);
+* `solver_failures`: solves that failed (`diag_solver_failed`; for a
+  controller without that key, e.g. the HFA, ticks whose `diag_fallback`
+  says a QP failed and its documented fallback was used);
+* `late_solutions`: solves abandoned at their deadline (`diag_late_solution`);
+* `late_ticks`: ticks whose actuation arrived at or after the next tick and
+  was dropped (`late_tick`);
+* `fallback_ticks`: ticks that ran a fallback: `diag_fallback`, `diag_fault`
+  (the HFA's safe actuation) or a late tick; `fallback_fraction` of all ticks;
 * `events`: count of every plant event by name.
+
+Measured wall-clock quantities, which differ from machine to machine and run
+to run (everything else is a function of the run's inputs and seed), carry a
+`wall_` prefix: `wall_controller_step_us` (median and 99th percentile of the
+wall time of `controller.step`), `wall_time_s`, `wall_realtime_factor`.
 """
 
 from __future__ import annotations
@@ -30,15 +44,16 @@ import numpy as np
 
 from hopopt.sim.log import RunLog
 
-__all__ = ["summarize", "hop_touchdowns", "flights", "MIN_FLIGHT", "SUMMARY_KEYS"]
+__all__ = ["summarize", "timing_counts", "hop_touchdowns", "flights", "MIN_FLIGHT", "SUMMARY_KEYS"]
 
 MIN_FLIGHT = 0.02  # s
 
 SUMMARY_KEYS = (
     "scenario", "controller", "plant", "sensing", "seed", "duration_s", "hops", "fell", "fall_time_s",
     "roll_range_deg", "pitch_range_deg", "roll_std_deg", "pitch_std_deg", "peak_compression_mm",
-    "apex_height_mean_m", "hop_period_mean_s", "vel_rmse_mps", "controller_step_us", "qp_fallbacks",
-    "events", "wall_time_s", "realtime_factor",
+    "apex_height_mean_m", "hop_period_mean_s", "vel_rmse_mps", "timing_mode", "compute_latency_ms",
+    "solver_failures", "late_solutions", "late_ticks", "fallback_ticks", "fallback_fraction",
+    "events", "wall_controller_step_us", "wall_time_s", "wall_realtime_factor",
 )  # fmt: skip
 
 
@@ -76,6 +91,23 @@ def hop_touchdowns(log: RunLog, min_flight: float = MIN_FLIGHT) -> list[float]:
     return times
 
 
+def timing_counts(log: RunLog) -> dict:
+    """`solver_failures`, `late_solutions`, `late_ticks`, `fallback_ticks` and `fallback_fraction` of a run (module docstring)."""
+    late_tick = log["late_tick"].astype(bool)
+    fallback_tick = late_tick.copy()
+    for key in ("diag_fallback", "diag_fault"):
+        if key in log:
+            fallback_tick |= log[key] > 0
+    failed_key = "diag_solver_failed" if "diag_solver_failed" in log else "diag_fallback"
+    return {
+        "solver_failures": int(np.sum(log[failed_key] > 0)) if failed_key in log else 0,
+        "late_solutions": int(np.sum(log["diag_late_solution"] > 0)) if "diag_late_solution" in log else 0,
+        "late_ticks": int(late_tick.sum()),
+        "fallback_ticks": int(fallback_tick.sum()),
+        "fallback_fraction": float(fallback_tick.mean()) if late_tick.size else 0.0,
+    }
+
+
 def summarize(log: RunLog, params, extra: dict | None = None) -> dict:
     """The summary dict of a run (keys `SUMMARY_KEYS` plus a few more); JSON-serializable.
 
@@ -101,8 +133,9 @@ def summarize(log: RunLog, params, extra: dict | None = None) -> dict:
             apexes.append(float(log["p_z"][j] - ground_under_foot[j]))
 
     v_err = log["v"][:, 0:2] - log["cmd_v_xy"]
-    step_us = log["controller_step_us"]
-    fallbacks = int(np.sum(log["diag_fallback"] > 0)) if "diag_fallback" in log else 0
+    step_us = log["wall_controller_step_us"]
+    latency_ms = log["compute_latency_s"] * 1e3
+    n = len(t)
     counts = Counter(e.name for e in log.events)
     summary = {
         "scenario": meta.get("scenario"),
@@ -128,17 +161,22 @@ def summarize(log: RunLog, params, extra: dict | None = None) -> dict:
             "x": float(np.sqrt(np.mean(v_err[:, 0] ** 2))) if len(t) else None,
             "y": float(np.sqrt(np.mean(v_err[:, 1] ** 2))) if len(t) else None,
         },
-        "controller_step_us": {
-            "median": float(np.median(step_us)) if len(t) else None,
-            "p99": float(np.percentile(step_us, 99)) if len(t) else None,
+        "timing_mode": meta.get("timing_mode"),
+        "compute_latency_ms": {
+            "median": float(np.median(latency_ms)) if n else None,
+            "p99": float(np.percentile(latency_ms, 99)) if n else None,
         },
-        "qp_fallbacks": fallbacks,
+        **timing_counts(log),
         "events": dict(sorted(counts.items())),
         "stance_fraction": float(contact.mean()) if len(t) else None,
         "yaw_drift_deg": float(np.degrees(log["yaw"][-1] - log["yaw"][0])) if len(t) else None,
         "max_horizontal_speed_mps": float(np.max(np.linalg.norm(log["v"][:, 0:2], axis=1))) if len(t) else None,
+        "wall_controller_step_us": {
+            "median": float(np.median(step_us)) if n else None,
+            "p99": float(np.percentile(step_us, 99)) if n else None,
+        },
         "wall_time_s": _finite_or_none(meta.get("wall_time_s", math.nan)),
-        "realtime_factor": _finite_or_none(meta.get("realtime_factor", math.nan)),
+        "wall_realtime_factor": _finite_or_none(meta.get("wall_realtime_factor", math.nan)),
     }
     if extra:
         summary.update(extra)

@@ -114,6 +114,8 @@ def plot_run(log: RunLog, out_dir: str | Path, name: str = "run") -> FigurePaths
     axes[5].set_title("(f) lateral velocity", fontsize=9, loc="left")
     axes[5].set_xlabel("time [s]")
     title = f"{meta.get('scenario')} / {meta.get('plant')} plant / {meta.get('controller')} / {meta.get('sensing')} sensing"
+    if meta.get("timing_mode") == "wallclock":
+        title += " / WALL-CLOCK timing (not reproducible)"
     if meta.get("fell"):
         title += f" - FELL at {meta.get('fall_time_s'):.2f} s"
     fig.suptitle(title, fontsize=10)

@@ -36,7 +36,7 @@ import numpy as np
 from hopopt.codegen.build import LIBRARY_NAME, build_onboard
 from hopopt.codegen.export import export_onboard, fingerprint
 from hopopt.hfa.allocation import EPS_ABS, MAX_ITER
-from hopopt.hfa.controller import DIAGNOSTIC_KEYS, check_controller_options
+from hopopt.hfa.controller import DIAGNOSTIC_KEYS, check_controller_options, check_timing
 from hopopt.interface import Actuation, Command, StateEstimate
 from hopopt.params import Params
 
@@ -130,7 +130,8 @@ _OUTPUT_SCALARS = ("time_in_phase", "leg_length", "p_z", "E_sys", "f_cz_des", "f
 _OUTPUT_VECTORS = (
     "f_c_cmd", "tau_des", "tau_b_des", "e_R", "tau_leg_alloc", "tau_res", "tau_rotor", "p_foot", "p_foot_des", "q_des",
 )
-_OUTPUT_TIMES = ("solve_time_us", "stance_qp_time_us", "propeller_qp_time_us", "step_time_us")
+# The C struct's *_time_us fields, named as the diagnostics (wall_ prefix: measured, not modeled).
+_OUTPUT_TIMES = ("wall_solve_time_us", "wall_stance_qp_time_us", "wall_propeller_qp_time_us", "wall_step_time_us")
 
 
 class HFAOutputs(ctypes.Structure):
@@ -437,11 +438,13 @@ class OnboardHFAController:
         roll_pitch_des=(0.0, 0.0),
         eps_abs: float = EPS_ABS,
         max_iter: int = MAX_ITER,
+        timing=None,
     ):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
         propellers_enabled, rp, eps_abs, max_iter = check_controller_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter)
         self.params = params
+        self.timing = check_timing(timing, "hfa-onboard")
         self.rate_hz: float = params.hfa.rate_hz
         self.propellers_enabled = propellers_enabled
         self.roll_pitch_des = rp

@@ -73,6 +73,7 @@ from hopopt.hfa.fsm import Phase, PhaseMachine
 from hopopt.hfa.planner import HFAPlanner
 from hopopt.interface import Actuation, Command, StateEstimate
 from hopopt.params import Params
+from hopopt.timing import ComputeTiming, load_timing
 
 __all__ = ["HFAController", "DIAGNOSTIC_KEYS"]
 
@@ -109,10 +110,10 @@ DIAGNOSTIC_KEYS: tuple[str, ...] = (
     "fault",  # int, safe actuation sent
     "fault_reason",  # str, "" without fault
     "fallback",  # int, a QP failed and its documented fallback was used
-    "solve_time_us",  # us, QP update + solve + polish wall time of this tick (both QPs)
-    "stance_qp_time_us",  # us, of the stance QP (0 when not run)
-    "propeller_qp_time_us",  # us, of the propeller QP (0 when not run)
-    "step_time_us",  # us, wall time of step() up to the diagnostics
+    "wall_solve_time_us",  # us, QP update + solve + polish wall time of this tick (both QPs)
+    "wall_stance_qp_time_us",  # us, of the stance QP (0 when not run)
+    "wall_propeller_qp_time_us",  # us, of the propeller QP (0 when not run)
+    "wall_step_time_us",  # us, wall time of step() up to the diagnostics
     "polish_failed",  # int, a solved QP's polish was rejected: ProxSuite's own solution was used
 )
 
@@ -150,6 +151,15 @@ def check_controller_options(propellers_enabled, roll_pitch_des, eps_abs, max_it
     return propellers_enabled, rp, float(eps_abs), int(max_iter)
 
 
+def check_timing(timing, default_name: str) -> ComputeTiming:
+    """The controller's `ComputeTiming`: the given one, or the `default_name` entry of `configs/timing.toml`."""
+    if timing is None:
+        return load_timing(default_name)
+    if not isinstance(timing, ComputeTiming):
+        raise TypeError(f"timing must be a hopopt.timing.ComputeTiming (got {type(timing).__name__})")
+    return timing
+
+
 class HFAController:
     """The HFA controller; implements `hopopt.interface.Controller`.
 
@@ -158,6 +168,9 @@ class HFAController:
         propellers_enabled: False for the no-assist comparison (thrusts zero).
         roll_pitch_des: (2,) rad desired roll and pitch of `R_des` (upright by default).
         eps_abs, max_iter: ProxSuite settings of both QPs.
+        timing: its `hopopt.timing.ComputeTiming` (default: the `hfa` entry of
+            `configs/timing.toml`); the simulator reads it to delay each tick's
+            actuation by the modeled compute latency.
 
     `step(t, estimate, command) -> Actuation` with `tau_m` (3,) N m, `thrusts`
     (3,) N and the diagnostics described in the module docstring.
@@ -170,11 +183,13 @@ class HFAController:
         roll_pitch_des=(0.0, 0.0),
         eps_abs: float = EPS_ABS,
         max_iter: int = MAX_ITER,
+        timing: ComputeTiming | None = None,
     ):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
         propellers_enabled, rp, eps_abs, max_iter = check_controller_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter)
         self.params = params
+        self.timing = check_timing(timing, "hfa")
         self.rate_hz: float = params.hfa.rate_hz
         self.propellers_enabled = propellers_enabled
         self.roll_pitch_des = rp
@@ -344,10 +359,10 @@ class HFAController:
             "fault": 0,
             "fault_reason": "",
             "fallback": int(fallback),
-            "solve_time_us": stance_time_us + propeller_time_us,
-            "stance_qp_time_us": stance_time_us,
-            "propeller_qp_time_us": propeller_time_us,
-            "step_time_us": (time.perf_counter() - start) * 1e6,
+            "wall_solve_time_us": stance_time_us + propeller_time_us,
+            "wall_stance_qp_time_us": stance_time_us,
+            "wall_propeller_qp_time_us": propeller_time_us,
+            "wall_step_time_us": (time.perf_counter() - start) * 1e6,
             "polish_failed": int(polish_failed),
         }
         return Actuation(tau_m=tau_m, thrusts=thrusts, diagnostics=diagnostics)
@@ -399,10 +414,10 @@ class HFAController:
             "fault": 1,
             "fault_reason": reason,
             "fallback": 0,
-            "solve_time_us": 0.0,
-            "stance_qp_time_us": 0.0,
-            "propeller_qp_time_us": 0.0,
-            "step_time_us": (time.perf_counter() - start) * 1e6,
+            "wall_solve_time_us": 0.0,
+            "wall_stance_qp_time_us": 0.0,
+            "wall_propeller_qp_time_us": 0.0,
+            "wall_step_time_us": (time.perf_counter() - start) * 1e6,
             "polish_failed": 0,
         }
         return Actuation(tau_m=zeros, thrusts=self._safe_thrusts.copy(), diagnostics=diagnostics)

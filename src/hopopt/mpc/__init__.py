@@ -36,12 +36,15 @@ __all__ = [
 ]
 
 
-def make_controller(name: str, params, settings: MPCSettings | None = None):
-    """The baseline called `name`: "mpc" (convex), "nmpc" / "nmpc_rti" (RTI) or "nmpc_full" (full solves)."""
+def make_controller(name: str, params, settings: MPCSettings | None = None, timing=None):
+    """The baseline called `name`: "mpc" (convex), "nmpc" / "nmpc_rti" (RTI) or "nmpc_full" (full solves).
+
+    timing: a `hopopt.timing.ComputeTiming` (default: the controller's entry of `configs/timing.toml`).
+    """
     if name == "mpc":
-        return ConvexMPCController(params, settings)
+        return ConvexMPCController(params, settings, timing)
     if name in ("nmpc", "nmpc_rti"):
-        return NMPCController(params, settings, mode="rti")
+        return NMPCController(params, settings, mode="rti", timing=timing)
     if name == "nmpc_full":
-        return NMPCController(params, settings, mode="full")
+        return NMPCController(params, settings, mode="full", timing=timing)
     raise ValueError(f"unknown MPC baseline {name!r}; expected one of 'mpc', 'nmpc', 'nmpc_rti', 'nmpc_full'")

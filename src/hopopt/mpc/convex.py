@@ -83,6 +83,7 @@ from hopopt.mpc.problem import (
 )
 from hopopt.mpc.settings import ConvexSolverSettings, MPCSettings
 from hopopt.params import Params
+from hopopt.timing import ComputeTiming
 
 __all__ = [
     "SolverStatus",
@@ -575,9 +576,10 @@ class ConvexMPCController(MPCControllerBase):
     """The convex SRB-MPC as a `Controller`: `ConvexMPCController(params, settings)`; see `ConvexSRBMPC` and `MPCControllerBase`."""
 
     name = "mpc"
+    timing_name = "mpc"
 
-    def __init__(self, params: Params, settings: MPCSettings | None = None):
-        super().__init__(params, settings)
+    def __init__(self, params: Params, settings: MPCSettings | None = None, timing: ComputeTiming | None = None):
+        super().__init__(params, settings, timing)
         self.mpc = ConvexSRBMPC(params, self.settings)
 
     def _solve(self, problem: MPCProblem, t: float) -> SolveResult:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -16,15 +17,17 @@ from hopopt.mpc.problem import NU, MPCPlan, MPCProblem, SolveResult, SolverStatu
 from hopopt.mpc.schedule import ReferenceInputs, SchedulePredictor, build_reference
 from hopopt.mpc.settings import MPCSettings
 from hopopt.params import Params
+from hopopt.timing import ComputeClock, ComputeTiming, load_timing
 
 __all__ = ["MPCControllerBase", "DIAGNOSTIC_KEYS"]
 
 # Keys of `Actuation.diagnostics`, identical on every tick.
 DIAGNOSTIC_KEYS = (
-    "phase", "solved_this_tick", "solve_time_us", "build_time_us", "solver_time_us", "solver_iterations",
+    "phase", "solved_this_tick", "solve_latency_s", "plan_arrived", "solve_pending",
+    "wall_solve_time_us", "wall_build_time_us", "wall_solver_time_us", "solver_iterations",
     "solver_status", "objective",
-    "fallback", "fallbacks_total", "late_solve", "late_solves_total", "failed_solves_total", "solves_total",
-    "compute_time_us", "tick_deadline_miss", "tick_deadline_misses_total",
+    "fallback", "fallbacks_total", "solver_failed", "late_solution", "late_solutions_total", "failed_solves_total",
+    "solves_total", "wall_compute_time_us",
     "f_c_cmd", "tau_des", "thrust_cmd", "torque_saturated", "horizon_s", "n_stance_steps",
     "time_to_phase_end_s", "predicted_apex_height", "ground_height", "plan_age_s",
 )  # fmt: skip
@@ -34,11 +37,25 @@ class MPCControllerBase:
     """The sampled-data loop of the MPC baselines (`Controller` protocol): phase machine, solves, fallbacks.
 
     `step(t, estimate, command)` runs at `rate_hz` (`loop.rate_hz`). A solve
-    happens on the first tick, then every 1 / `loop.solve_rate_hz` s, on the
+    is due on the first tick, then every 1 / `loop.solve_rate_hz` s, on the
     tick where the phase machine switches (`loop.solve_on_phase_change`) and
     whenever the held plan's phase at `t` disagrees with the phase machine (a
     schedule mismatch). Between solves the held plan's interval at `t` is
     applied (its contact force re-mapped through the current Jacobian).
+
+    Timing (`hopopt.timing`): the solver runs beside the loop. A solve
+    started on the tick at t_s from that tick's estimate takes the latency
+    the controller's `ComputeClock` gives (a seeded draw of `timing.solve` in
+    `modeled` mode, the measured wall time in `wallclock` mode); its plan is
+    used from the first tick at or after t_s + latency, the previous plan
+    until then. One solve at a time: a solve that falls due while another is
+    running starts on the first tick after that one has finished. Deadline
+    policy: a solve whose latency exceeds `loop.solve_deadline_ms` is
+    abandoned at t_s + deadline, its plan is never applied (`late_solution`
+    on that tick, a fallback), and the next solve may start from then; its
+    iterate still warm-starts the next solve. With zero latency (the
+    stability analysis' `ZERO_TIMING`) a plan is used on the tick it was
+    solved, as a synchronous loop would.
 
     Actuation:
 
@@ -52,35 +69,43 @@ class MPCControllerBase:
     * thrusts: the plan's, clipped to [0, t_max] (the QP bounds them already).
 
     Fallback: a failed solve (status other than solved, or non-finite) or a
-    late one (wall time above `loop.solve_deadline_ms`) is not applied: the
+    late one (latency above `loop.solve_deadline_ms`) is not applied: the
     previous plan's interval at `t` is ("the previous solution's next step");
     without a previous plan, the safe allocation: the HFA vertical law
     `eq:push_impedance_energy` straight up in stance, T_base / 3 per rotor.
-    Each such tick sets `fallback` and is counted in `fallbacks_total`; a
-    late solve's result still warm-starts the next solve. A non-finite
-    estimate gives zero hip torques and T_base / 3, also as a fallback.
+    Each such tick sets `fallback` and is counted in `fallbacks_total`. So
+    does a stance tick whose held plan still says flight while the touchdown
+    solve is running (the safe allocation then). A non-finite estimate gives
+    zero hip torques and T_base / 3, also as a fallback.
 
     Diagnostics (`DIAGNOSTIC_KEYS`, the same keys on every tick): `phase` (1
-    stance, 0 flight); `solved_this_tick`; `solve_time_us` (the whole MPC
-    update of this tick: schedule, reference, linearization, QP or NLP, plan;
-    0 on ticks that did not solve), split into `build_time_us` and
-    `solver_time_us`; `solver_iterations`; `solver_status` (`SolverStatus`
+    stance, 0 flight); `solved_this_tick` (a solve started); `solve_latency_s`
+    (its latency from the clock, 0 on other ticks); `plan_arrived` (a plan
+    became the held plan on this tick); `solve_pending` (a solve is running
+    after this tick); `solver_iterations`; `solver_status` (`SolverStatus`
     codes, -1 on ticks that did not solve); `objective`; `fallback`,
-    `fallbacks_total`; `late_solve`, `late_solves_total`;
-    `failed_solves_total`, `solves_total`; `compute_time_us` (this step()),
-    `tick_deadline_miss` (above `loop.tick_deadline_ms`, the paper's 2 ms) and
-    its total; `f_c_cmd` (3,) N W (zero in flight), `tau_des` (3,) N m W (the
+    `fallbacks_total`; `solver_failed` (a solve started on this tick failed),
+    `failed_solves_total`; `late_solution` (a solve was abandoned at its
+    deadline on this tick), `late_solutions_total`; `solves_total`; the
+    measured wall times, which are not used by the loop in `modeled` mode and
+    differ from machine to machine: `wall_solve_time_us` (the whole MPC
+    update of this tick: schedule, reference, linearization, QP or NLP, plan;
+    0 on ticks that did not solve), split into `wall_build_time_us` and
+    `wall_solver_time_us`, and `wall_compute_time_us` (this step());
+    `f_c_cmd` (3,) N W (zero in flight), `tau_des` (3,) N m W (the
     applied first interval's moment about the CoM, r_c x f_c + M_t t),
     `thrust_cmd` (3,) N; `torque_saturated`; `horizon_s`, `n_stance_steps`,
     `time_to_phase_end_s`, `predicted_apex_height` (m above ground) of the
     last schedule; `ground_height` (m); `plan_age_s`.
 
-    Subclasses implement `_solve(problem, t) -> SolveResult` and set `name`.
+    Subclasses implement `_solve(problem, t) -> SolveResult` and set `name`
+    and `timing_name` (the entry of `configs/timing.toml`).
     """
 
     name = "mpc"
+    timing_name = "mpc"
 
-    def __init__(self, params: Params, settings: MPCSettings | None = None):
+    def __init__(self, params: Params, settings: MPCSettings | None = None, timing: ComputeTiming | None = None):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
         if settings is None:
@@ -96,6 +121,10 @@ class MPCControllerBase:
             )
         self.params = params
         self.settings = settings
+        self.timing = load_timing(self.timing_name) if timing is None else timing
+        if not isinstance(self.timing, ComputeTiming):
+            raise TypeError(f"timing must be a hopopt.timing.ComputeTiming (got {type(self.timing).__name__})")
+        self.clock = ComputeClock(self.timing)  # the simulator binds the run's clock (bind_clock)
         self.rate_hz: float = settings.loop.rate_hz
         self.solve_period = 1.0 / settings.loop.solve_rate_hz
         self.planner = HFAPlanner(params)
@@ -120,9 +149,17 @@ class MPCControllerBase:
         self.plan: MPCPlan | None = None
         self.warm: MPCPlan | None = None
         self.next_solve_time = -math.inf
-        self.counts = {"fallbacks": 0, "late": 0, "failed": 0, "solves": 0, "tick_misses": 0}
+        self.counts = {"fallbacks": 0, "late": 0, "failed": 0, "solves": 0}
         self._last_phase: int | None = None
         self._last_attempt_failed = False
+        self._pending: _PendingSolve | None = None  # the solve running beside the loop
+        self._solve_wanted = False  # a solve fell due while another was running
+
+    def bind_clock(self, clock: ComputeClock) -> None:
+        """Use this run's `ComputeClock` for the solve latencies (the simulator calls it before `reset`)."""
+        if not isinstance(clock, ComputeClock):
+            raise TypeError(f"clock must be a hopopt.timing.ComputeClock (got {type(clock).__name__})")
+        self.clock = clock
 
     def reset(self, estimate: StateEstimate) -> None:
         """Restart: phase from the leg length, counters and warm starts cleared, ground height from the foot if in stance."""
@@ -214,6 +251,52 @@ class MPCControllerBase:
             u[2] = float(f[0])
         return u
 
+    def _start_solve(self, t: float, estimate: StateEstimate, command: Command, phase: int, leg_out, diag: dict) -> None:
+        """Build and solve from this tick's estimate; the outcome is used at t + the clock's latency (`_collect`)."""
+        wall_start = time.perf_counter()
+        problem = self.build(t, estimate, command, phase, leg_out)
+        build_us = (time.perf_counter() - wall_start) * 1e6
+        self.last_problem = problem
+        result = self._solve(problem, t)
+        # The whole MPC update: schedule, reference, linearization, QP/NLP, plan.
+        solve_us = (time.perf_counter() - wall_start) * 1e6
+        latency = self.clock.solve_latency(solve_us * 1e-6)
+        deadline = 1e-3 * self.settings.loop.solve_deadline_ms
+        self.counts["solves"] += 1
+        self.next_solve_time = t + self.solve_period
+        ok = result.plan is not None and result.status == SolverStatus.SOLVED
+        if result.plan is not None:
+            self.warm = result.plan  # the next solve starts after this one ends, from its iterate
+        if not ok:
+            self.counts["failed"] += 1
+        late = latency > deadline
+        self._pending = _PendingSolve(result.plan if ok else None, ok, late, t + (deadline if late else latency))
+        diag.update(
+            solved_this_tick=True, solve_latency_s=latency, wall_solve_time_us=solve_us, wall_build_time_us=build_us,
+            wall_solver_time_us=result.solve_time_us, solver_iterations=result.iterations, solver_status=result.status,
+            objective=result.objective, solver_failed=not ok,
+            horizon_s=problem.schedule.horizon_s, n_stance_steps=int(problem.schedule.stance.sum()),
+            time_to_phase_end_s=problem.schedule.time_to_next_event(),
+            predicted_apex_height=float(problem.schedule.apex_heights[0]) if problem.schedule.apex_heights.size else math.nan,
+        )  # fmt: skip
+
+    def _collect(self, t: float, diag: dict) -> bool:
+        """Take the running solve's outcome if it is ready at t; True when it cannot be used (a fallback tick)."""
+        pending = self._pending
+        if pending is None or t < pending.t_ready - 1e-12:
+            return False
+        self._pending = None
+        self._last_attempt_failed = not pending.ok
+        if pending.late:
+            self.counts["late"] += 1
+            diag["late_solution"] = True
+            return True
+        if not pending.ok:
+            return True
+        self.plan = pending.plan
+        diag["plan_arrived"] = True
+        return False
+
     def step(self, t: float, estimate: StateEstimate, command: Command) -> Actuation:
         """One control tick (see the class docstring)."""
         tick_start = time.perf_counter()
@@ -236,6 +319,7 @@ class MPCControllerBase:
             self.ground_height = float(estimate.p[2] - leg_out[4])
         phase_changed = self._last_phase is not None and phase != self._last_phase
         self._last_phase = phase
+        fallback = self._collect(t, diag)  # a solve that finished by t replaces the held plan first
         mismatch = self.plan is not None and bool(self.plan.stance[self.plan.index_at(t)]) != (phase == Phase.STANCE)
         due = (
             t >= self.next_solve_time - 1e-9
@@ -244,48 +328,22 @@ class MPCControllerBase:
             # (then the periodic solve retries: a failure is not retried every tick).
             or (mismatch and not self._last_attempt_failed)
         )
-        fallback = False
         diag.update(
-            solver_status=SolverStatus.NOT_SOLVED_THIS_TICK, solver_iterations=0, solve_time_us=0.0,
-            build_time_us=0.0, solver_time_us=0.0,
+            solver_status=SolverStatus.NOT_SOLVED_THIS_TICK, solver_iterations=0, solve_latency_s=0.0,
+            wall_solve_time_us=0.0, wall_build_time_us=0.0, wall_solver_time_us=0.0,
         )  # fmt: skip
-        if due:
-            solve_start = time.perf_counter()
-            problem = self.build(t, estimate, command, phase, leg_out)
-            build_us = (time.perf_counter() - solve_start) * 1e6
-            self.last_problem = problem
-            result = self._solve(problem, t)
-            # The whole MPC update: schedule, reference, linearization, QP/NLP, plan.
-            solve_us = (time.perf_counter() - solve_start) * 1e6
-            self.counts["solves"] += 1
-            self.next_solve_time = t + self.solve_period
-            late = solve_us > 1e3 * self.settings.loop.solve_deadline_ms
-            ok = result.plan is not None and result.status == SolverStatus.SOLVED
-            if result.plan is not None:
-                self.warm = result.plan
-            if late:
-                self.counts["late"] += 1
-            if not ok:
-                self.counts["failed"] += 1
-            self._last_attempt_failed = not ok
-            if ok and not late:
-                self.plan = result.plan
-            else:
-                fallback = True
-            diag.update(
-                solved_this_tick=True, solve_time_us=solve_us, build_time_us=build_us,
-                solver_time_us=result.solve_time_us, solver_iterations=result.iterations,
-                solver_status=result.status, objective=result.objective, late_solve=late,
-                horizon_s=problem.schedule.horizon_s, n_stance_steps=int(problem.schedule.stance.sum()),
-                time_to_phase_end_s=problem.schedule.time_to_next_event(),
-                predicted_apex_height=float(problem.schedule.apex_heights[0]) if problem.schedule.apex_heights.size else math.nan,
-            )  # fmt: skip
+        self._solve_wanted = self._solve_wanted or due
+        if self._solve_wanted and self._pending is None:
+            self._solve_wanted = False
+            self._start_solve(t, estimate, command, phase, leg_out, diag)
+            fallback = self._collect(t, diag) or fallback  # a zero-latency plan is used on its own tick
         elif self.last_problem is not None:
             sch = self.last_problem.schedule
             diag.update(
                 horizon_s=sch.horizon_s, n_stance_steps=int(sch.stance.sum()), time_to_phase_end_s=sch.time_to_next_event(),
                 predicted_apex_height=float(sch.apex_heights[0]) if sch.apex_heights.size else math.nan,
             )  # fmt: skip
+        diag["solve_pending"] = self._pending is not None
         plan_matches = self.plan is not None and bool(self.plan.stance[self.plan.index_at(t)]) == (phase == Phase.STANCE)
         if self.plan is not None and (plan_matches or phase == Phase.FLIGHT):
             u = self.plan.inputs_at(t)
@@ -321,19 +379,25 @@ class MPCControllerBase:
         return self._finish(tau, thrusts, f_c, tau_des, diag, tick_start)
 
     def _finish(self, tau, thrusts, f_c, tau_des, diag, tick_start) -> Actuation:
-        compute_us = (time.perf_counter() - tick_start) * 1e6
-        miss = compute_us > 1e3 * self.settings.loop.tick_deadline_ms
-        if miss:
-            self.counts["tick_misses"] += 1
         diag.update(
             f_c_cmd=np.asarray(f_c, dtype=float).copy(), tau_des=np.asarray(tau_des, dtype=float), thrust_cmd=thrusts.copy(),
-            fallbacks_total=self.counts["fallbacks"], late_solves_total=self.counts["late"],
+            fallbacks_total=self.counts["fallbacks"], late_solutions_total=self.counts["late"],
             failed_solves_total=self.counts["failed"], solves_total=self.counts["solves"],
-            compute_time_us=compute_us, tick_deadline_miss=miss, tick_deadline_misses_total=self.counts["tick_misses"],
+            wall_compute_time_us=(time.perf_counter() - tick_start) * 1e6,
         )  # fmt: skip
-        for key in ("solved_this_tick", "late_solve", "fallback", "tick_deadline_miss", "torque_saturated"):
+        for key in ("solved_this_tick", "plan_arrived", "solve_pending", "solver_failed", "late_solution", "fallback", "torque_saturated"):
             diag[key] = bool(diag[key])
         return Actuation(tau_m=np.asarray(tau, dtype=float), thrusts=np.asarray(thrusts, dtype=float), diagnostics=diag)
+
+
+@dataclass(frozen=True)
+class _PendingSolve:
+    """A solve running beside the loop: its plan (None when failed), outcome, and when it is ready (s)."""
+
+    plan: MPCPlan | None
+    ok: bool
+    late: bool  # latency above the deadline: abandoned at t_ready = t_solve + deadline
+    t_ready: float
 
 
 def _rz(yaw: float) -> np.ndarray:

@@ -61,6 +61,7 @@ from hopopt.mpc.loop import MPCControllerBase
 from hopopt.mpc.problem import NU, MPCPlan, MPCProblem, SolveResult, SolverStatus, friction_polygon
 from hopopt.mpc.settings import MPCSettings
 from hopopt.params import Params
+from hopopt.timing import ComputeTiming
 
 __all__ = ["NMPC", "NMPCController", "NX_Q", "quat_to_R_sx", "quat_mul_sx", "R_to_quat", "first_step_feasible"]
 
@@ -543,8 +544,9 @@ def _qp_options(qpsol: str, tol: float, max_iter: int) -> dict:
 class NMPCController(MPCControllerBase):
     """The NMPC as a `Controller`: `NMPCController(params, settings, mode="full" | "rti")`; see `NMPC` and `MPCControllerBase`."""
 
-    def __init__(self, params: Params, settings: MPCSettings | None = None, mode: str = "rti"):
-        super().__init__(params, settings)
+    def __init__(self, params: Params, settings: MPCSettings | None = None, mode: str = "rti", timing: ComputeTiming | None = None):
+        self.timing_name = "nmpc" if mode == "rti" else "nmpc-full"
+        super().__init__(params, settings, timing)
         self.mode = mode
         self.name = f"nmpc_{mode}"
         self.nmpc = NMPC(params, self.settings, mode=mode)

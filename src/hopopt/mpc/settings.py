@@ -77,9 +77,8 @@ class LoopSettings:
     solve_rate_hz: float = _f(100.0, "Hz", doc="MPC solve rate; between solves the plan's current step is applied")
     solve_on_phase_change: bool = _f(True, "-", "any", doc="also solve on the tick where the phase machine switches")
     solve_deadline_ms: float = _f(
-        10.0, "ms", doc="a solve longer than this is late: its result is not applied (fallback) but warm-starts the next"
+        10.0, "ms", doc="a solve whose latency (hopopt.timing) exceeds this is abandoned at the deadline: its plan is never applied (fallback)"
     )
-    tick_deadline_ms: float = _f(2.0, "ms", doc="the paper's 2 ms control period; ticks slower than this are counted")
     plan_foot_placement: bool = _f(
         False, "-", "any", doc="False: flight foot target from the HFA Raibert rule (eq:s2s_raibert); True: see convex.py"
     )

@@ -57,6 +57,7 @@ from hopopt.sim.log import EventRecord, LogBuilder, RunLog
 from hopopt.sim.plant import Event, HybridState, InitialCondition, PlantError, make_plant
 from hopopt.sim.scenario import Scenario, load_scenario
 from hopopt.sim.sensing import Estimator, LatencyModel, preset
+from hopopt.timing import ComputeClock, run_timing
 
 __all__ = ["IntegratorSettings", "HybridIntegrator", "SimResult", "simulate", "ControllerOff", "FALL_ANGLE"]
 
@@ -331,6 +332,7 @@ def simulate(
     plant_options: dict | None = None,
     integrator_settings: IntegratorSettings | None = None,
     stop_on_fall: bool = True,
+    timing: str | None = None,
 ) -> SimResult:
     """Run `scenario` with `controller` in the loop on the chosen plant.
 
@@ -345,6 +347,14 @@ def simulate(
     caller); plant_options: keyword arguments of the plant class;
     stop_on_fall: end the run at the first fall (trunk or rotor on the
     ground, |roll| or |pitch| above 60 deg) or plant failure.
+    timing: "modeled" or "wallclock" overrides the mode of the controller's
+    timing model (`hopopt.timing`; default: the model's own, "modeled" for
+    the packaged ones). The actuation of the tick at t_k is applied at
+    t_k + link delay + the clock's tick latency (a seeded draw, or the
+    measured wall time of `step` in wallclock mode); one arriving at or after
+    t_k+1 is dropped and the previous one holds (`late_tick`). A controller
+    with `bind_clock` gets the run's clock for its own (solve) latencies; one
+    without a `timing` attribute has zero compute latency.
     """
     if not isinstance(params, Params):
         raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
@@ -363,9 +373,15 @@ def simulate(
         raise ValueError(f"duration must be a positive number of seconds (got {duration!r})")
 
     wall_start = time.perf_counter()
-    rng_terrain, rng_sensors, rng_latency, rng_wind = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(4)
+    timing_model = run_timing(controller, timing)
+    # Spawned children are independent of how many are spawned: the first four
+    # streams are the same as before the compute stream was added.
+    rng_terrain, rng_sensors, rng_latency, rng_wind, rng_compute = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(5)
     )
+    clock = ComputeClock(timing_model, rng_compute)
+    if callable(getattr(controller, "bind_clock", None)):
+        controller.bind_clock(clock)
     terrain = scenario.terrain.realize(rng_terrain)
     the_plant = make_plant(plant, params, terrain, **(plant_options or {}))
     integrator = HybridIntegrator(the_plant, integrator_settings)
@@ -394,7 +410,7 @@ def simulate(
     ch_est = builder.channel("_est", (24,))
     ch_cmd = builder.channel("_cmd", (3,))
     ch_act = builder.channel("_act", (12,))
-    ch_misc = builder.channel("_misc", (8,))
+    ch_misc = builder.channel("_misc", (10,))
     ch_mode = builder.channel("contact_mode", (), np.int8)
     ch_patch = builder.channel("patch", (), np.int16)
     ch_est_contact = builder.channel("est_contact", (), np.int8)
@@ -417,6 +433,8 @@ def simulate(
         bar = tqdm(total=n_ticks, unit="tick", desc=f"{scenario.name}/{the_plant.name}", mininterval=0.5, leave=False)
     loop_start = time.perf_counter()
     sv = the_plant.state_vector(state)
+    applied = actuators.apply(np.zeros(3), np.zeros(3))  # what holds before the first actuation arrives
+    n_late_ticks = 0
     for k in range(n_ticks):
         t = k * period
         estimate = estimator.measure(t, sv.p, sv.v, sv.R, sv.omega, sv.q, sv.qd)
@@ -424,9 +442,16 @@ def simulate(
             command = Command(v_xy_des=v_des_table[k], h_des=schedule.h_des)
         tic = time.perf_counter()
         actuation = controller.step(t, estimate, command)
-        controller_us = (time.perf_counter() - tic) * 1e6
-        applied = actuators.apply(actuation.tau_m, actuation.thrusts)
-        delay = latency.sample()
+        wall_step_s = time.perf_counter() - tic  # a diagnostic; the loop uses the clock's latency
+        compute_latency = clock.tick_latency(wall_step_s)
+        delay = latency.sample() + compute_latency
+        late_tick = delay >= period
+        if late_tick:
+            # Arrives at or after the next tick: dropped, the previous actuation holds (hopopt.timing).
+            n_late_ticks += 1
+            u_new = u_prev
+        else:
+            applied = actuators.apply(actuation.tau_m, actuation.thrusts)
         if has_wind:
             F_wind = disturbances.wind_force(sv.v)
             disturbances.advance_wind(period)
@@ -434,7 +459,7 @@ def simulate(
         # Log the tick (the state sampled at t, before the new actuation acts; t and the command after the loop).
         ch_x[k] = the_plant.log_vector(state)
         np.concatenate((estimate.p, estimate.v, estimate.R.ravel(), estimate.omega, estimate.q, estimate.qd), out=ch_est[k])
-        np.concatenate((actuation.tau_m, actuation.thrusts, applied.tau_m, applied.thrust_cmd), out=ch_act[k])
+        np.concatenate((actuation.tau_m, actuation.thrusts, applied.tau_m, applied.thrust_cmd), out=ch_act[k])  # applied: held if late
         ch_mode[k] = int(state.mode)
         ch_est_contact[k] = estimator.stance
         ch_patch[k] = state.patch
@@ -445,12 +470,16 @@ def simulate(
         t_apply = t + delay
         breaks = disturbances.breakpoints(t, t_next) if disturbances.pushes else ()
         if breaks:
-            cuts = sorted({t, t_next, *([t_apply] if delay > 0 else []), *breaks})
-        elif delay > 0:
+            cuts = sorted({t, t_next, *([t_apply] if delay > 0 and not late_tick else []), *breaks})
+        elif delay > 0 and not late_tick:
             cuts = (t, t_apply, t_next)
         else:
             cuts = (t, t_next)
-        u_new = the_plant.pack_input(applied.tau_m, applied.thrust_cmd, F_wind)
+        if not late_tick:
+            u_new = the_plant.pack_input(applied.tau_m, applied.thrust_cmd, F_wind)
+        elif has_wind:
+            u_new = u_new.copy()
+            u_new[6:9] = F_wind
         if has_wind:
             u_prev = u_prev.copy()
             u_prev[6:9] = F_wind  # the wind of this tick acts under the previous actuation too
@@ -475,7 +504,8 @@ def simulate(
             reason = f"plant: {err}"
         u_prev = u_new
         misc = ch_misc[k]
-        misc[0], misc[1], misc[2] = controller_us, delay, len(records) - n_events_before
+        misc[0], misc[1], misc[2] = wall_step_s * 1e6, delay, len(records) - n_events_before
+        misc[8], misc[9] = compute_latency, late_tick
         if has_wind:
             misc[3:6] = F_wind
             misc[6:8] = disturbances.wind_velocity[:2]
@@ -519,9 +549,12 @@ def simulate(
         "fell": fell,
         "fall_time_s": fall_time,
         "fall_reason": fall_reason,
+        "timing": timing_model.to_dict(),
+        "timing_mode": timing_model.mode,
+        "late_ticks": n_late_ticks,
         "wall_time_s": time.perf_counter() - wall_start,
-        "loop_wall_time_s": loop_wall,
-        "realtime_factor": sim_time / loop_wall if loop_wall > 0 else math.inf,
+        "wall_loop_time_s": loop_wall,
+        "wall_realtime_factor": sim_time / loop_wall if loop_wall > 0 else math.inf,
         "contact_modes": {m.name.lower(): int(m) for m in ContactMode},
         "patches": [p.name for p in terrain.patches],
         "diagnostic_codes": codes.codes,
@@ -699,8 +732,8 @@ def _signals(plant, arrays: dict, params: Params) -> dict[str, np.ndarray]:
     signals.update({"tau_cmd": act[:, 0:3], "thrust_cmd": act[:, 3:6], "tau_applied": act[:, 6:9], "thrust_applied": act[:, 9:12]})
     misc = arrays["_misc"]
     signals.update({
-        "controller_step_us": misc[:, 0], "delay_s": misc[:, 1], "events_in_tick": misc[:, 2].astype(int),
-        "F_wind": misc[:, 3:6], "wind_xy": misc[:, 6:8],
+        "wall_controller_step_us": misc[:, 0], "delay_s": misc[:, 1], "events_in_tick": misc[:, 2].astype(int),
+        "F_wind": misc[:, 3:6], "wind_xy": misc[:, 6:8], "compute_latency_s": misc[:, 8], "late_tick": misc[:, 9] > 0,
     })  # fmt: skip
     signals["in_contact"] = arrays["contact_mode"] != int(ContactMode.FLIGHT)
     return signals

@@ -61,6 +61,15 @@ class RunLog:
     def names(self) -> list[str]:
         return sorted(self._signals)
 
+    @property
+    def reproducible_names(self) -> list[str]:
+        """Every signal except the measured wall-clock ones (`wall_` in the name, e.g. `diag_wall_step_time_us`).
+
+        These are a function of the run's inputs and seed alone: identical for
+        the same run on any machine and under any load in modeled timing.
+        """
+        return [name for name in self.names if "wall_" not in name]
+
     def events_named(self, name: str) -> list[EventRecord]:
         return [e for e in self.events if e.name == name]
 

@@ -42,10 +42,14 @@ only with them):
   tick). The convex MPC / NMPC baselines keep more (`reset` drops the plan,
   the warm start, the solve clock, and re-learns the ground height, 0 m here
   from `loop.initial_ground_height`), so for them the reset does change the
-  closed loop (the first solve of the hop is cold); moreover their late-solve
-  fallback depends on the wall clock, which makes their hop non-deterministic
-  under load unless the deadline is off (`hopopt.experiment.ControllerFactory`,
-  which the CLI and the studies use, turns it off).
+  closed loop (the first solve of the hop is cold).
+* **Zero compute latency.** The loop here applies no tick latency, and
+  `hopopt.experiment.ControllerFactory` (what the CLI and the studies use)
+  gives the built-in controllers `hopopt.timing.ZERO_TIMING`, so a plan is
+  used on the tick it was solved from and no solve is late: the hop is a
+  function of the state alone (a seeded latency draw would make it depend on
+  how many ticks came before). The HFA's modeled tick latency (about 0.1 ms
+  of the 2 ms period, `configs/timing.toml`) is left out of the analysis.
 
 End of the hop: the first time after at least one plant touchdown that the
 vertical CoM velocity crosses 0 from + to - in flight. The crossing is
