@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -58,3 +59,62 @@ def test_bad_run_arguments_name_what_is_wrong(capsys):
     assert "no_such_scenario" in capsys.readouterr().err
     assert cli_main(["run", "indoor", "--controller", "mpc", "--no-propellers", "--no-progress"]) == 1
     assert "only supported by the HFA" in capsys.readouterr().err
+
+
+def test_run_warns_when_the_fallback_ran_more_than_one_percent_of_the_ticks(tmp_path, capsys):
+    """NMPC with full solves: its modeled solves (33 ms median) never meet the 10 ms deadline, so it runs the fallback."""
+    out = tmp_path / "full"
+    assert cli_main(["run", "indoor", "--controller", "nmpc-full", "--duration", "0.3", "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["timing_mode"] == "modeled"
+    assert summary["late_solutions"] >= 5 and summary["fallback_fraction"] > 0.9
+    log = RunLog.load(out / "log.npz")
+    assert summary["fallback_ticks"] == int(np.sum(log["diag_fallback"] > 0))
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and "ran a fallback" in err and f"{summary['late_solutions']} late solutions" in err
+    # The HFA on the same run: no fallback, no warning.
+    assert cli_main(["run", "indoor", "--duration", "0.3", "--out", str(tmp_path / "hfa"), "--no-progress"]) == 0
+    assert "warning:" not in capsys.readouterr().err
+
+
+def test_wallclock_timing_says_so_in_the_summary(tmp_path):
+    assert cli_main(["run", "indoor", "--duration", "0.1", "--timing", "wallclock", "--out", str(tmp_path), "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["timing_mode"] == "wallclock"
+    log = RunLog.load(tmp_path / "log.npz")
+    np.testing.assert_allclose(log["compute_latency_s"], 1e-6 * log["wall_controller_step_us"], rtol=1e-12)
+
+
+def test_run_with_a_controller_named_by_import_path(tmp_path, monkeypatch):
+    """A controller from outside the package (tests/user_controllers.py) runs like a built-in one."""
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    from hopopt.sim import simulate
+    from user_controllers import SpringHopper
+
+    assert cli_main(["run", "indoor", "--controller", "user_controllers:SpringHopper", "--duration", "0.4",
+                     "--out", str(tmp_path), "--no-progress"]) == 0  # fmt: skip
+    log = RunLog.load(tmp_path / "log.npz")
+    from hopopt.params import load
+
+    params = load()
+    direct = simulate(params, "indoor", SpringHopper(params), duration=0.4, progress=False).log
+    for name in log.reproducible_names:
+        np.testing.assert_array_equal(log[name], direct[name], err_msg=name)
+    assert np.all(log["compute_latency_s"] == 0.0)  # it declares no timing model: zero compute latency
+
+
+@pytest.mark.parametrize(
+    ("name", "message"),
+    [
+        ("user_controllers:not_a_controller", "not a Controller"),
+        ("user_controllers:nothing_here", "has no attribute 'nothing_here'"),
+        ("no_such_module_xyz:make", "cannot import 'no_such_module_xyz'"),
+        ("hfa2", "unknown controller 'hfa2'"),
+        ("user_controllers:SpringHopper.x", "unknown controller"),
+    ],
+)
+def test_bad_controller_names_are_one_line_errors(name, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    assert cli_main(["run", "indoor", "--controller", name, "--duration", "0.1", "--out", str(tmp_path / "x"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1

@@ -56,8 +56,9 @@ def test_full_indoor_run_keeps_hopping(params):
     """The paper's indoor run (9.4 s, piecewise forward and lateral commands) on the SRB plant with the HFA.
 
     The closed loop is sensitive: trajectories from 1e-13 apart (the onboard
-    twin) separate within seconds. Over seeds 0-47 none of the runs fell with
-    the default parameters (README), so this one run stands for that sweep.
+    twin) separate within seconds. With zero compute latency none of seeds
+    0-47 fell; with the modeled timing 7 of seeds 0-7 keep hopping (README),
+    so this one run (seed 0) is one sample of that sweep.
     """
     result = simulate(params, "indoor", HFAController(params), progress=False)
     log, summary = result.log, summarize(result.log, params)

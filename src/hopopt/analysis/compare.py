@@ -329,8 +329,11 @@ def compare_runs(results_by_controller: dict, out_dir: str | Path, rotor_radius_
         f"# Controller comparison: {reference[0]} / {reference[1]} plant / {reference[2]} sensing, "
         f"seeds {seeds[next(iter(seeds))]}\n\n"
         "Every figure is measured in these runs (`hopopt.analysis.compare`). Rotor energy: thrust impulse and the "
-        f"ideal induced energy of momentum theory with an assumed {rotor_radius_m} m disk radius. Compute time: "
-        "wall time of `controller.step` on this machine; misses: ticks above the paper's 2 ms period.\n\n"
+        f"ideal induced energy of momentum theory with an assumed {rotor_radius_m} m disk radius. Timing: the tick and "
+        "solve latencies the loop used (`hopopt.timing`: seeded draws of each controller's latency model in modeled "
+        "mode, so the table is the same on any machine; measured in wallclock mode); fallback ticks ran a fallback "
+        "(a failed or late solve, a stance tick before the touchdown plan arrived, a late tick). The wall compute "
+        "column is `controller.step` measured on the machine that ran this, for information.\n\n"
     )
     _atomic_write(out / "compare.md", (header + markdown_table(rows)).encode())
     _overlay({name: logs[0] for name, logs in logs_by_name.items()}, out)
