@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,11 +88,25 @@ def test_bad_input_is_one_line_error(tmp_path, capsys, argv, words):
     assert words in _error_line(capsys)
 
 
-def test_unknown_controller_is_rejected_by_the_parser(tmp_path, capsys):
-    with pytest.raises(SystemExit) as done:
-        cli_main(["stability", "orbit", "--controller", "nmpc-full", "--out", str(tmp_path)])
-    assert done.value.code == 2
-    assert "invalid choice" in capsys.readouterr().err
+def test_unknown_controller_is_a_one_line_error(tmp_path, capsys):
+    assert cli_main(["stability", "orbit", "--controller", "nmpc-full", "--out", str(tmp_path)]) == 1
+    assert "cannot be used by the stability analysis" in _error_line(capsys)
+    assert cli_main(["stability", "orbit", "--controller", "no_such_module_q:make", "--out", str(tmp_path)]) == 1
+    assert "cannot import 'no_such_module_q'" in _error_line(capsys)
+
+
+def test_orbit_of_a_controller_named_by_import_path(tmp_path, monkeypatch):
+    """The HFA built by a user factory (tests/user_controllers.py) has the built-in HFA's orbit and multipliers."""
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    results = {}
+    for name in ("hfa", "user_controllers:zero_latency_hfa"):
+        out = tmp_path / name.replace(":", "_")
+        assert cli_main(["stability", "orbit", "--controller", name, "--workers", "2", "--out", str(out), "--no-progress"]) == 0
+        results[name] = json.loads((out / "orbit.json").read_text())
+    builtin, user = results["hfa"], results["user_controllers:zero_latency_hfa"]
+    assert user["controller"] == "user_controllers:zero_latency_hfa"
+    assert user["period_s"] == pytest.approx(builtin["period_s"], abs=1e-12)
+    assert user["spectral_radius"] == pytest.approx(builtin["spectral_radius"], rel=1e-9)
 
 
 def test_map_axis_rejects_what_parse_axis_would(params):

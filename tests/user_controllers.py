@@ -43,5 +43,13 @@ def make_spring_hopper(params):
     return SpringHopper(params)
 
 
+def zero_latency_hfa(params):
+    """The HFA as a user factory, with zero compute latency (what the stability analysis gives the built-ins)."""
+    from hopopt.hfa import HFAController
+    from hopopt.timing import ZERO_TIMING
+
+    return HFAController(params, timing=ZERO_TIMING)
+
+
 def not_a_controller(params):
     return object()

@@ -193,7 +193,8 @@ def add_parser(sub) -> None:
     m.set_defaults(func=_margins)
 
     o = s_sub.add_parser("orbit", help="hopping orbit by Newton shooting, Floquet multipliers, decay check")
-    o.add_argument("--controller", default="hfa", choices=STABILITY_CONTROLLERS)
+    o.add_argument("--controller", default="hfa", metavar="NAME",
+                   help=f"{', '.join(STABILITY_CONTROLLERS)} or package.module:factory (default: hfa)")
     o.add_argument("--plant", default="srb", help="the orbit runs on the SRB plant (ideal sensing)")
     o.add_argument("--v-des", nargs=2, default=(0.0, 0.0), metavar=("VX", "VY"), help="commanded velocity, m/s, heading frame")
     o.add_argument("--method", default="fd", choices=("fd", "analytic", "both"))
@@ -208,7 +209,8 @@ def add_parser(sub) -> None:
     g.add_argument("--phase", default="flight", choices=("flight", "stance"), help="loop of a phase_margin map")
     g.add_argument("--axis", default="roll", choices=("roll", "pitch"), help="loop of a phase_margin map")
     g.add_argument("--sensing", default="realistic", choices=("ideal", "realistic"))
-    g.add_argument("--controller", default="hfa", choices=STABILITY_CONTROLLERS, help="orbit of a spectral_radius map")
+    g.add_argument("--controller", default="hfa", metavar="NAME",
+                   help=f"orbit of a spectral_radius map: {', '.join(STABILITY_CONTROLLERS)} or package.module:factory")
     g.add_argument("--v-des", nargs=2, default=(0.0, 0.0), metavar=("VX", "VY"))
     g.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     common(g, "stability")
