@@ -76,6 +76,10 @@ __all__ = [
     "load_scenario",
     "scenario_path",
     "SCENARIO_NAMES",
+    "scenario_data",
+    "scenario_from_data",
+    "apply_scenario_values",
+    "scenario_with_values",
 ]
 
 SCENARIO_NAMES = ("indoor", "outdoor", "push", "slope")
@@ -392,3 +396,103 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"file {path}: not valid TOML ({err})") from None
     return _parse(data, path.stem, str(path))
+
+
+# --------------------------------------------------------------------------- #
+# Changed copies (parameter sweeps)
+# --------------------------------------------------------------------------- #
+
+
+def scenario_data(name_or_path: str | Path) -> tuple[dict, Path]:
+    """The raw parsed TOML of a packaged scenario (by name) or a file, and its path (nothing validated yet)."""
+    if not isinstance(name_or_path, (str, Path)):
+        raise TypeError(f"scenario must be a name or a path (got {type(name_or_path).__name__})")
+    text = str(name_or_path)
+    if text in SCENARIO_NAMES:
+        path = scenario_path(text)
+    else:
+        path = Path(text)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"scenario {text!r} is neither a packaged scenario ({', '.join(SCENARIO_NAMES)}) nor a file"
+            )
+    try:
+        return tomllib.loads(path.read_text()), path
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"file {path}: not valid TOML ({err})") from None
+
+
+def scenario_from_data(data: dict, default_name: str = "scenario", source: str = "<dict>") -> Scenario:
+    """Validate an already parsed scenario mapping (the file layout of the module docstring)."""
+    return _parse(data, default_name, source)
+
+
+def _split_scenario_path(path: str) -> list[str | int]:
+    """"push[0].force_N[1]" -> ["push", 0, "force_N", 1]; raises ScenarioError naming the path."""
+    if not isinstance(path, str) or not path:
+        raise ScenarioError(f"scenario path must be a non-empty string like 'terrain[0].mu' (got {path!r})")
+    parts: list[str | int] = []
+    for piece in path.split("."):
+        name, bracket, rest = piece.partition("[")
+        if not name:
+            raise ScenarioError(f"{path}: every dotted part needs a key name")
+        parts.append(name)
+        while bracket:
+            index, closing, rest = rest.partition("]")
+            if not closing or (rest and not rest.startswith("[")):
+                raise ScenarioError(f"{path}: an index must look like [i]")
+            try:
+                parts.append(int(index))
+            except ValueError:
+                raise ScenarioError(f"{path}: an index must be an integer (got [{index}])") from None
+            bracket, rest = ("[", rest[1:]) if rest else ("", "")
+    return parts
+
+
+def apply_scenario_values(data: dict, values: dict[str, object]) -> dict:
+    """A deep copy of raw scenario data with dotted paths set (`push[0].force_N[0]`, `terrain[0].mu`,
+    `push[0].start_s`, `duration_s`, `wind.mean_mps[1]`).
+
+    Every table and list on the way must exist; the last key of a table may be
+    new (e.g. `terrain[0].slope_deg`), and an unknown one is then rejected by
+    `scenario_from_data`. Raises `ScenarioError` naming the path.
+    """
+    import copy
+
+    out = copy.deepcopy(data)
+    for path, value in values.items():
+        parts = _split_scenario_path(path)
+        node = out
+        where = path
+        for depth, part in enumerate(parts):
+            last = depth == len(parts) - 1
+            if isinstance(part, int):
+                if not isinstance(node, list):
+                    raise ScenarioError(f"{where}: {_join_scenario_path(parts[:depth])} is not a list")
+                if not -len(node) <= part < len(node):
+                    raise ScenarioError(f"{where}: index {part} is outside the {len(node)} entries of {_join_scenario_path(parts[:depth])}")
+            else:
+                if not isinstance(node, dict):
+                    raise ScenarioError(f"{where}: {_join_scenario_path(parts[:depth])} is not a table")
+                if not last and part not in node:
+                    raise ScenarioError(f"{where}: not in the scenario (only its last key may be new)")
+            if last:
+                node[part] = copy.deepcopy(value)
+            else:
+                node = node[part]
+    return out
+
+
+def _join_scenario_path(parts: list[str | int]) -> str:
+    text = ""
+    for part in parts:
+        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else part)
+    return text
+
+
+def scenario_with_values(name_or_path: str | Path, values: dict[str, object]) -> Scenario:
+    """A scenario with dotted fields changed (see `apply_scenario_values`), validated like a file:
+    a value the loader would reject raises `ScenarioError` naming the field."""
+    data, path = scenario_data(name_or_path)
+    changed = ", ".join(f"{k}={v!r}" for k, v in values.items())
+    return scenario_from_data(apply_scenario_values(data, values), path.stem, f"{path} (changed: {changed})" if values else str(path))
