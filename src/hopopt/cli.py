@@ -86,6 +86,10 @@ def _run(args) -> int:
           f"{latency['median']:.3f} ms median ({latency['p99']:.3f} p99); wall realtime factor {s['wall_realtime_factor']:.1f}x")
     _warn_fallbacks(s)
     print(f"wrote {out}/ (log.npz, summary.json, params.json, figures)")
+    if args.animate:
+        from hopopt.cli_viewer import animate
+
+        print(f"wrote {animate(out)}")
     return 0
 
 
@@ -159,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--timing", default=None, choices=TIMING_MODES,
                        help="compute latencies: modeled (seeded, the default) or wallclock (measured on this machine)")
     p_run.add_argument("--config", default=None, help="parameter file (default: packaged)")
+    p_run.add_argument("--animate", action="store_true", help="also write OUT/replay.html (see `hopopt animate`)")
     p_run.set_defaults(func=_run)
 
     p_cmp = sub.add_parser("compare", help="run several controllers on identical scenario, plant, sensing and seeds")
@@ -180,10 +185,14 @@ def build_parser() -> argparse.ArgumentParser:
     p_gen.add_argument("--config", default=None, help="parameter file (default: packaged)")
     p_gen.set_defaults(func=_codegen)
 
+    from hopopt.cli_export import add_parser as add_export
     from hopopt.cli_stability import add_parser as add_stability
     from hopopt.cli_sweep import add_parser as add_sweep
+    from hopopt.cli_viewer import add_parser as add_animate
 
     add_stability(sub)
+    add_animate(sub)
+    add_export(sub)
     add_sweep(sub)
     return parser
 
