@@ -118,3 +118,32 @@ def test_bad_controller_names_are_one_line_errors(name, message, tmp_path, capsy
     assert cli_main(["run", "indoor", "--controller", name, "--duration", "0.1", "--out", str(tmp_path / "x"), "--no-progress"]) == 1
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
+
+
+def test_compare_a_user_controller_on_two_workers_equals_in_process(tmp_path, monkeypatch):
+    """`hopopt compare` with tests/user_controllers.py:SpringHopper beside the HFA, on a 2-process Dask cluster."""
+    tests_dir = str(Path(__file__).parent)
+    monkeypatch.syspath_prepend(tests_dir)
+    monkeypatch.setenv("PYTHONPATH", tests_dir)  # the Dask workers are fresh processes
+    argv = ["compare", "indoor", "--controllers", "hfa,user_controllers:SpringHopper", "--seeds", "0-1",
+            "--duration", "0.4", "--no-progress"]  # fmt: skip
+    assert cli_main([*argv, "--workers", "2", "--out", str(tmp_path / "two")]) == 0
+    assert cli_main([*argv, "--out", str(tmp_path / "here")]) == 0
+    two = json.loads((tmp_path / "two" / "compare.json").read_text())
+    here = json.loads((tmp_path / "here" / "compare.json").read_text())
+    assert [r["controller"] for r in two] == ["hfa", "user_controllers:SpringHopper"]
+    for a, b in zip(two, here):
+        assert {k: v for k, v in a.items() if "wall_" not in k} == {k: v for k, v in b.items() if "wall_" not in k}
+    # The user controller's row is its runs': the thrust impulse of a direct simulation of seed 0 and 1.
+    from hopopt.params import load
+    from hopopt.sim import simulate
+    from user_controllers import SpringHopper
+
+    params = load()
+    impulses = []
+    for seed in (0, 1):
+        log = simulate(params, "indoor", SpringHopper(params), seed=seed, duration=0.4, progress=False).log
+        thrust = np.clip(log["thrust_applied"], 0.0, None).sum(axis=1)
+        impulses.append(float(np.sum(thrust) * 0.002))  # each tick's applied thrust held for its 2 ms
+    assert two[1]["thrust_impulse_Ns"] == pytest.approx(np.mean(impulses), rel=1e-9)
+    assert two[1]["compute_latency_us_median"] == 0.0  # it declares no timing model

@@ -114,7 +114,8 @@ def _compare(args) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     out = Path(args.out or f"runs/compare_{Path(args.scenario).stem}_{args.plant}")
     rows = compare(args.scenario, controllers, load(args.config), out, plant=args.plant, sensing=args.sensing,
-                   seeds=parse_seeds(args.seeds), duration=args.duration, progress=not args.no_progress, timing=args.timing)
+                   seeds=parse_seeds(args.seeds), duration=args.duration, progress=not args.no_progress, timing=args.timing,
+                   workers=args.workers, scheduler=args.scheduler)
     print((out / "compare.md").read_text())
     print(f"wrote {out}/ (compare.json, compare.md, figures) with {len(rows)} rows")
     return 0
@@ -168,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p_cmp = sub.add_parser("compare", help="run several controllers on identical scenario, plant, sensing and seeds")
     p_cmp.add_argument("scenario")
-    p_cmp.add_argument("--controllers", default="hfa,mpc,nmpc", help="comma-separated (default: hfa,mpc,nmpc)")
+    p_cmp.add_argument("--controllers", default="hfa,mpc,nmpc",
+                       help="comma-separated built-in names or package.module:factory (default: hfa,mpc,nmpc)")
     p_cmp.add_argument("--plant", default="srb", choices=PLANTS)
     p_cmp.add_argument("--sensing", default=None, choices=SENSING)
     p_cmp.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,5 (default: 0-4)")
@@ -176,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--out", default=None, help="output folder (default: runs/compare_SCENARIO_PLANT)")
     p_cmp.add_argument("--no-progress", action="store_true")
     p_cmp.add_argument("--timing", default=None, choices=TIMING_MODES, help="modeled (default) or wallclock")
+    p_cmp.add_argument("--workers", type=int, default=0,
+                       help="local Dask worker processes for the runs (default 0: one after another in this process)")
+    p_cmp.add_argument("--scheduler", default=None, help="tcp://HOST:PORT of a running Dask scheduler instead")
     p_cmp.add_argument("--config", default=None, help="parameter file (default: packaged)")
     p_cmp.set_defaults(func=_compare)
 

@@ -303,23 +303,40 @@ def compare(
     duration: float | None = None,
     progress: bool = True,
     timing: str | None = None,
+    workers: int = 0,
+    scheduler: str | None = None,
 ) -> list[dict]:
-    """Run every controller on identical scenario, plant, sensing, seeds and timing mode; write compare.json/.md and figures."""
+    """Run every controller on identical scenario, plant, sensing, seeds and timing mode; write compare.json/.md and figures.
+
+    The runs go through the sweep engine (`hopopt.sweep`): the seeds are a
+    one-axis sweep per controller. workers=0 runs them in this process; N > 0
+    on a local Dask cluster of N processes; scheduler: an existing Dask
+    cluster's address. A run that raises ends the comparison with a
+    ValueError naming the controller, the seed and the exception.
+    """
     from hopopt.analysis.compare import compare_runs
+    from hopopt.sweep.engine import run_points
+    from hopopt.sweep.spec import spec_from_dict
 
     if not controllers:
         raise ValueError("controllers must name at least one controller")
     for name in controllers:
         ControllerSpec(name).check()  # every name and import path before the first run
-    results: dict[str, list] = {}
-    for name in controllers:
-        results[name] = []
-        for seed in seeds:
-            request = RunRequest(scenario, name, plant, sensing=sensing, seed=seed, duration=duration, timing=timing)
-            if progress:
-                print(f"== {name}, seed {seed}", flush=True)
-            results[name].append(simulate_request(request, params, progress=progress))
+    data = {"scenario": str(scenario), "controllers": list(controllers), "plant": plant, "seeds": list(seeds), "axes": {}}
+    if sensing is not None:
+        data["sensing"] = sensing
+    if duration is not None:
+        data["duration_s"] = float(duration)
+    if timing is not None:
+        data["fixed"] = {"controller.timing.mode": timing}
+    points = spec_from_dict(data, default_name="compare", params=params).points(keep_logs=True)
+    rows = run_points(points, workers=workers, scheduler=scheduler, progress=progress)
+    results: dict[str, list] = {name: [] for name in controllers}
+    for row in rows:
+        if row["status"] == "error":
+            raise ValueError(f"{row['controller']}, seed {row['seed']}: the run failed: {row.get('error')}")
+        results[row["controller"]].append(row["log"])
     out = Path(out_dir)
-    rows = compare_runs(results, out)
+    table = compare_runs(results, out)
     write_json_atomically(out / "params.json", params_record(params))
-    return rows
+    return table
