@@ -5,7 +5,11 @@ The sweep: the indoor scenario hopping in place, HFA on the SRB plant with reali
 plant mass (4 values) x floor friction (4 values) x seeds 0-1, 1.0 s simulated per run.
 Timed: `run_sweep` from the first submission to `results.parquet` written (scheduling, transfer,
 Parquet writes included); not timed: starting the LocalCluster and one warm-up run per worker
-(imports, compiled plant functions), the same warm-up the loop gets. `engine_overhead_fraction`
+(imports, compiled plant functions), the same warm-up the loop gets. Each configuration runs the
+32 runs twice: the first pass (`*_cold`) also pays each process's first use of every parameter
+set's compiled functions (loaded from the disk cache, or compiled), which a long sweep pays once
+per worker; the second pass (new keys' folder, same processes) is the steady state that the
+headline numbers use. `engine_overhead_fraction`
 is (1-worker sweep time - loop time) / loop time, where the loop builds each run's parameters,
 scenario and controller and calls `simulate` + `summarize` in this process; the fastest of
 `--repeats` interleaved timings of each is used. `engine_overhead_fraction_cpu` is the same in
@@ -88,16 +92,19 @@ def loop_time(points) -> Timing:
     from hopopt.sim.sensing import SensingPreset
 
     _warm_up()
-    cpu = _tree_cpu()
-    start = time.perf_counter()
-    for p in points:
-        plant = validate(_json.loads(p.plant_params))
-        model = validate(_json.loads(p.controller_params))
-        scenario = scenario_from_data(_json.loads(p.scenario), p.scenario_name, p.scenario_source)
-        result = simulate(plant, scenario, ControllerSpec(p.controller)(model), plant=p.plant,
-                          sensing=SensingPreset(**dict(p.sensing)), seed=p.seed, duration=p.duration, progress=False)
-        summarize(result.log, plant)
-    return Timing(time.perf_counter() - start, _tree_cpu() - cpu)
+    passes = []
+    for _ in range(2):  # cold, then warm (the steady state)
+        cpu = _tree_cpu()
+        start = time.perf_counter()
+        for p in points:
+            plant = validate(_json.loads(p.plant_params))
+            model = validate(_json.loads(p.controller_params))
+            scenario = scenario_from_data(_json.loads(p.scenario), p.scenario_name, p.scenario_source)
+            result = simulate(plant, scenario, ControllerSpec(p.controller)(model), plant=p.plant,
+                              sensing=SensingPreset(**dict(p.sensing)), seed=p.seed, duration=p.duration, progress=False)
+            summarize(result.log, plant)
+        passes.append(Timing(time.perf_counter() - start, _tree_cpu() - cpu))
+    return tuple(passes)
 
 
 def sweep_time(points, workers: int) -> Timing:
@@ -114,14 +121,16 @@ def sweep_time(points, workers: int) -> Timing:
         n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR
     ) as cluster, Client(cluster) as client:
         client.run(_warm_up)
-        with tempfile.TemporaryDirectory() as out:
-            cpu = _tree_cpu()
-            start = time.perf_counter()
-            outcome = run_sweep(points, out, client=client, progress=False)
-            elapsed = Timing(time.perf_counter() - start, _tree_cpu() - cpu)
-    if outcome.computed != len(points) or outcome.failed:
-        raise RuntimeError(f"the benchmark sweep did not complete: {outcome}")
-    return elapsed
+        passes = []
+        for _ in range(2):  # cold, then warm: a fresh folder each time, so every run is computed again
+            with tempfile.TemporaryDirectory() as out:
+                cpu = _tree_cpu()
+                start = time.perf_counter()
+                outcome = run_sweep(points, out, client=client, progress=False)
+                passes.append(Timing(time.perf_counter() - start, _tree_cpu() - cpu))
+            if outcome.computed != len(points) or outcome.failed:
+                raise RuntimeError(f"the benchmark sweep did not complete: {outcome}")
+    return tuple(passes)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,12 +144,15 @@ def main(argv: list[str] | None = None) -> int:
     n = len(points)
     # Interleaved, so that a slow spell of a shared machine does not land on one configuration only.
     load_before = os.getloadavg()
-    timings: dict[str, list[Timing]] = {"loop": [], "one": [], "two": []}
+    timings: dict[str, list[Timing]] = {k: [] for k in ("loop", "one", "two", "loop_cold", "one_cold", "two_cold")}
     for _ in range(args.repeats):
-        timings["loop"].append(loop_time(points))
-        timings["one"].append(sweep_time(points, 1))
-        timings["two"].append(sweep_time(points, 2))
+        for key, measure in (("loop", lambda: loop_time(points)), ("one", lambda: sweep_time(points, 1)),
+                             ("two", lambda: sweep_time(points, 2))):  # fmt: skip
+            cold, warm = measure()
+            timings[f"{key}_cold"].append(cold)
+            timings[key].append(warm)
     loop, one, two = (min(t.wall for t in timings[k]) for k in ("loop", "one", "two"))
+    loop_cold, one_cold, two_cold = (min(t.wall for t in timings[k]) for k in ("loop_cold", "one_cold", "two_cold"))
     cpu_loop, cpu_one = (min(t.cpu for t in timings[k]) for k in ("loop", "one"))
     results = {
         "runs": n,
@@ -155,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         "engine_overhead_fraction": (one - loop) / loop,
         "engine_overhead_ms_per_run": (one - loop) / n * 1e3,
         "engine_overhead_fraction_cpu": (cpu_one - cpu_loop) / cpu_loop,
+        "scaling_2_over_1_cold": one_cold / two_cold,
+        "engine_overhead_fraction_cold": (one_cold - loop_cold) / loop_cold,
         "cpu_loop_s": cpu_loop,
         "cpu_sweep_1_worker_s": cpu_one,
         "targets": TARGETS,
@@ -172,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
           f"engine overhead: {100 * results['engine_overhead_fraction']:+.1f} % "
           f"({results['engine_overhead_ms_per_run']:+.1f} ms per run; target <= {100 * TARGETS['engine_overhead_fraction']:.0f} %); "
           f"in CPU time (every process of the cluster): {100 * results['engine_overhead_fraction_cpu']:+.1f} %")
+    print(f"first pass (cold processes): scaling {results['scaling_2_over_1_cold']:.2f}x, "
+          f"engine overhead {100 * results['engine_overhead_fraction_cold']:+.1f} %")
     if args.json:
         print(f"wrote {write_json_atomically(args.json, results)}")
     return 0
