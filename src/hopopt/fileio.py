@@ -8,32 +8,26 @@ import tempfile
 from pathlib import Path
 
 
-def write_json_atomically(path: str | Path, payload) -> Path:
-    """Write `payload` as indented JSON to `path`; a reader never sees a partial file."""
+def write_bytes_atomically(path: str | Path, data: bytes) -> Path:
+    """Write `data` to `path` whole or not at all (the parent folder is created)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2, default=str)
-            f.write("\n")
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def write_json_atomically(path: str | Path, payload) -> Path:
+    """Write `payload` as indented JSON to `path`; a reader never sees a partial file."""
+    return write_bytes_atomically(path, (json.dumps(payload, indent=2, default=str) + "\n").encode())
 
 
 def write_text_atomically(path: str | Path, text: str) -> Path:
     """Write `text` to `path` whole or not at all."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_bytes_atomically(path, text.encode())

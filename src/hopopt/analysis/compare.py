@@ -57,6 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from hopopt.analysis.metrics import hop_touchdowns, timing_counts
+from hopopt.fileio import write_bytes_atomically
 from hopopt.sim.log import RunLog
 
 __all__ = ["compare_runs", "ROW_KEYS", "DEADLINE_US", "row_for_runs", "markdown_table"]
@@ -230,18 +231,6 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(descriptor, "wb") as stream:
-            stream.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
-
-
 def _overlay(logs_by_name: dict[str, RunLog], out_dir: Path) -> list[Path]:
     import matplotlib
 
@@ -324,7 +313,7 @@ def compare_runs(results_by_controller: dict, out_dir: str | Path, rotor_radius_
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = [row_for_runs(name, logs, rotor_radius_m) for name, logs in logs_by_name.items()]
-    _atomic_write(out / "compare.json", (json.dumps(rows, indent=2) + "\n").encode())
+    write_bytes_atomically(out / "compare.json", (json.dumps(rows, indent=2) + "\n").encode())
     header = (
         f"# Controller comparison: {reference[0]} / {reference[1]} plant / {reference[2]} sensing, "
         f"seeds {seeds[next(iter(seeds))]}\n\n"
@@ -335,6 +324,6 @@ def compare_runs(results_by_controller: dict, out_dir: str | Path, rotor_radius_
         "(a failed or late solve, a stance tick before the touchdown plan arrived, a late tick). The wall compute "
         "column is `controller.step` measured on the machine that ran this, for information.\n\n"
     )
-    _atomic_write(out / "compare.md", (header + markdown_table(rows)).encode())
+    write_bytes_atomically(out / "compare.md", (header + markdown_table(rows)).encode())
     _overlay({name: logs[0] for name, logs in logs_by_name.items()}, out)
     return rows

@@ -382,19 +382,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         return name_or_path
     if not isinstance(name_or_path, (str, Path)):
         raise TypeError(f"scenario must be a name or a path (got {type(name_or_path).__name__})")
-    text = str(name_or_path)
-    if text in SCENARIO_NAMES:
-        path = scenario_path(text)
-    else:
-        path = Path(text)
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"scenario {text!r} is neither a packaged scenario ({', '.join(SCENARIO_NAMES)}) nor a file"
-            )
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"file {path}: not valid TOML ({err})") from None
+    data, path = scenario_data(name_or_path)
     return _parse(data, path.stem, str(path))
 
 

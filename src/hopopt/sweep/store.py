@@ -29,7 +29,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from hopopt.fileio import write_json_atomically
+from hopopt.fileio import write_bytes_atomically, write_json_atomically
 
 __all__ = ["ResultStore", "rows_to_table", "DONE_STATUSES"]
 
@@ -90,17 +90,7 @@ class ResultStore:
 
     def write_log(self, key: str, data: bytes) -> Path:
         """A run's `log.npz` as `logs/<key>.npz`, atomically."""
-        path = self.dir / "logs" / f"{key}.npz"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return write_bytes_atomically(self.dir / "logs" / f"{key}.npz", data)
 
     def write_manifest(self, payload: dict) -> Path:
         return write_json_atomically(self.manifest_path, payload)
