@@ -7,6 +7,7 @@ import runpy
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
@@ -30,11 +31,34 @@ def test_paper_experiments_reduced(tmp_path):
     # Four scenarios on two plants plus the leg-only slope on each.
     assert len(results) == 10
     assert {r["case"]["plant"] for r in results.values()} == {"srb", "multibody"}
+    from hopopt.analysis.metrics import hop_touchdowns
+    from hopopt.params import load
+    from hopopt.sim import RunLog
+
+    l0 = load().robot.l0
     for label, r in results.items():
+        s = r["summary"]
         assert (tmp_path / label / "summary.json").is_file()
-        assert r["summary"]["duration_s"] > 0
+        # Every reported number recomputed from that run's own saved log.
+        log = RunLog.load(tmp_path / label / "log.npz")
+        assert s["duration_s"] == pytest.approx(log.meta["simulated_s"]) and s["duration_s"] > 0
+        assert s["fell"] == log.meta["fell"]
+        assert s["hops"] == len(hop_touchdowns(log))
+        roll = np.degrees(log["roll"])
+        assert s["roll_range_deg"] == pytest.approx([roll.min(), roll.max()])
+        contact = log["contact_mode"] != 0
+        if contact.any():
+            assert s["peak_compression_mm"] == pytest.approx(1e3 * np.max(l0 - np.linalg.norm(log["p_foot"][contact], axis=1)))
+        assert f"{s['hops']} in {s['duration_s']:.1f} s" in report or r["case"]["scenario"] == "slope"
+    # Known outcomes of the reduced runs (modeled timing, seed 0): without propellers the slope run
+    # falls within a second on both plants; indoor keeps hopping on both.
+    for plant in ("srb", "multibody"):
+        assert results[f"slope_{plant}_no_propellers"]["summary"]["fell"]
+        assert results[f"slope_{plant}_no_propellers"]["summary"]["fall_time_s"] < 1.0
+        assert not results[f"indoor_{plant}"]["summary"]["fell"] and results[f"indoor_{plant}"]["summary"]["hops"] >= 2
     # The push run lasts past the first push, so its recovery is measured.
     assert results["push_srb"]["push_recovery"] and "push 1 at 1.5 s" in report
+    assert results["push_srb"]["push_recovery"][0]["peak_tilt_deg"] > 10.0
     for paper_number in ("67.3", "[-15.8, +3.1]", "[-7.7, +2.2]", "upright", "unstable"):
         assert paper_number in report
 
@@ -46,7 +70,16 @@ def test_compare_hfa_mpc_reduced(tmp_path):
     assert set(results) == {"indoor_srb", "outdoor_srb", "push_srb", "slope_srb"}
     for rows in results.values():
         assert [r["controller"] for r in rows] == ["hfa", "mpc", "nmpc"]
+        for row in rows:
+            # Internal consistency of each row: survivors and fall reasons, hops per run.
+            assert row["runs_survived"] == row["runs"] - len(row["fall_reasons"])
+            assert row["hops_per_run"] == pytest.approx(row["hops"] / row["runs"])
+            assert row["timing_mode"] == "modeled"
     assert report.count("| hfa |") == 4
+    # Known outcomes of the reduced runs (modeled timing: the same on any machine).
+    by_name = {name: {r["controller"]: r for r in rows} for name, rows in results.items()}
+    assert by_name["indoor_srb"]["hfa"]["runs_survived"] == by_name["indoor_srb"]["hfa"]["runs"]
+    assert by_name["indoor_srb"]["mpc"]["runs_survived"] == by_name["indoor_srb"]["mpc"]["runs"]
 
 
 def test_stability_report_reduced(tmp_path):

@@ -105,7 +105,9 @@ def test_grid_expands_samples_times_controllers_times_seeds_with_distinct_stable
     assert [p.key for p in again] == keys  # a hash of the content, the same in every process
     # The key follows the content, not the labels: the same run by another path has the same key.
     data = json.loads(points[0].scenario)
-    assert data["terrain"][0]["mu"] == 0.4 and data["command"]["v_x_mps"] == [0.0] and data["duration_s"] == 0.4
+    assert data["terrain"][0]["mu"] == 0.4 and data["command"]["v_x_mps"] == [0.0]
+    # The spec's duration is the run's; the scenario keeps its own (a later push is not reached, not an error).
+    assert data["duration_s"] == 9.4 and points[0].duration == 0.4
     plant = json.loads(points[0].plant_params)["robot"]["mass"]["value"]
     controller = json.loads(points[0].controller_params)["robot"]["mass"]["value"]
     assert (plant, controller) == (3.0, 3.75)

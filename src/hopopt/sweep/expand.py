@@ -121,9 +121,10 @@ def _resolve(spec: SweepSpec, values: list[tuple[str, object]], base) -> _Resolv
     except ValueError as err:
         raise SpecError(_label(values, err)) from None
 
+    # The spec's duration is the run's (RunPoint.duration, given to simulate), as `hopopt run
+    # --duration` is: the scenario keeps its own, so a scenario push after the end of a short
+    # run is simply not reached rather than an error.
     data = dict(data)
-    if spec.duration is not None:
-        data["duration_s"] = spec.duration
     trigger = None
     try:
         data = apply_scenario_values(data, scenario_values)
