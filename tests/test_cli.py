@@ -30,13 +30,29 @@ def test_run_writes_log_summary_params_and_figures(tmp_path, capsys, params):
 
 def test_compare_two_seeds_writes_both_files_with_three_rows(tmp_path):
     code = cli_main(["compare", "indoor", "--controllers", "hfa,mpc,nmpc", "--seeds", "0-1", "--duration", "0.5",
-                     "--out", str(tmp_path), "--no-progress"])  # fmt: skip
+                     "--out", str(tmp_path), "--no-progress"])  # fmt: skip  (modeled timing: no deadline to pin)
     assert code == 0
     rows = json.loads((tmp_path / "compare.json").read_text())
     assert [r["controller"] for r in rows] == ["hfa", "mpc", "nmpc"]
-    assert all(r["runs"] == 2 and 0 <= r["runs_survived"] <= 2 for r in rows)
     table = (tmp_path / "compare.md").read_text()
     assert all(f"| {name} |" in table for name in ("hfa", "mpc", "nmpc"))
+    # Modeled timing: the rows are a function of the seeds. The same runs made directly give the
+    # same outcome (every controller survives the drop and the first stance) and the same figures.
+    from hopopt.analysis.metrics import hop_touchdowns
+    from hopopt.experiment import make_controller
+    from hopopt.params import load
+    from hopopt.sim import simulate
+
+    params = load()
+    for row in rows:
+        logs = [simulate(params, "indoor", make_controller(row["controller"], params), seed=seed, duration=0.5,
+                         progress=False).log for seed in (0, 1)]  # fmt: skip
+        assert row["runs"] == 2 and row["runs_survived"] == 2 == sum(not log.meta["fell"] for log in logs)
+        assert row["hops"] == sum(len(hop_touchdowns(log)) for log in logs) >= 2
+        roll = np.degrees(np.concatenate([log["roll"] for log in logs]))
+        assert row["roll_range_deg"] == pytest.approx([roll.min(), roll.max()], rel=1e-9)
+        impulse = np.mean([np.sum(log["thrust_applied"]) / log.meta["controller_rate_hz"] for log in logs])
+        assert row["thrust_impulse_Ns"] == pytest.approx(impulse, rel=1e-9)
 
 
 @pytest.mark.parametrize("text, seeds", [("0-4", [0, 1, 2, 3, 4]), ("3", [3]), ("0,2,5", [0, 2, 5])])

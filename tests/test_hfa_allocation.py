@@ -10,7 +10,7 @@ import proxsuite
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
-from scipy.optimize import minimize
+from scipy.optimize import linprog, minimize
 
 from hopopt import params as hopopt_params
 from hopopt.hfa.allocation import (
@@ -98,78 +98,105 @@ def leg_torques(f_c, R, J):
 # --------------------------------------------------------------------------- #
 
 
-@PROPERTY
-@given(case=stance_case())
-def test_stance_force_respects_friction_polygon_and_torque_bound(params, case):
-    f_cz_des, tau_des, r_c, R, J = case
-    result = stance_leg_force(f_cz_des, tau_des, r_c, R, J, params)
-    mu, tau_max = params.robot.limits.mu, params.robot.limits.tau_max
-    normals, ratio = friction_polygon(params.hfa.friction_polygon_sides)
-    f_c = result.f_c
-    assert result.status in (QPStatus.SOLVED, QPStatus.SKIPPED) and not result.fallback
-    assert f_c[2] == result.f_cz_cmd <= f_cz_des
-    assert np.all(normals @ f_c[:2] <= mu * f_c[2] * ratio + ROUND_OFF)  # inscribed polygon
-    assert np.linalg.norm(f_c[:2]) <= mu * f_c[2] + ROUND_OFF  # hence the true disk
-    tau_m = leg_torques(f_c, R, J)
-    assert np.max(np.abs(tau_m)) <= tau_max + ROUND_OFF
-    np.testing.assert_allclose(result.tau_m, tau_m, atol=1e-12)
-    assert np.max(np.abs(result.tau_m)) <= tau_max
-    # The vertical force is only changed when no known feasible f_xy exists at f_cz_des: neither
-    # f_xy = 0 nor the axial force (foot to CoM, clipped to the polygon) keeps the motors in bounds.
-    JtRt = J.T @ R.T
-    y_axial = -r_c[:2] / max(-r_c[2], 1e-6)
-    reach = np.max(normals @ y_axial)
-    y_axial = y_axial * min(1.0, (1 - SCALED_FORCE_MARGIN) * mu * ratio / max(reach, 1e-12))
-    f_cz_max = max(tau_max / np.max(np.abs(JtRt[:, 2])), tau_max / np.max(np.abs(JtRt @ np.r_[y_axial, 1.0])))
-    assert result.f_cz_max == pytest.approx(f_cz_max, rel=1e-12)
-    if f_cz_des > (1 - SCALED_FORCE_MARGIN) * f_cz_max:
-        assert result.f_cz_scaled and result.f_cz_cmd == pytest.approx((1 - SCALED_FORCE_MARGIN) * f_cz_max, rel=1e-14)
-        assert result.status == QPStatus.SOLVED
-        # The QP still tracks the moment: no worse than the known feasible axial force.
-        A, b, *_ = qp_terms(result.f_cz_cmd, tau_des, r_c, R, J)
-        axial = result.f_cz_cmd * y_axial
-        assert np.linalg.norm(A @ f_c[:2] + b) <= np.linalg.norm(A @ axial + b) + 1e-6
-    else:
-        assert not result.f_cz_scaled and result.f_cz_cmd == f_cz_des
-    # eq:tau_residual, with tau_leg_alloc = r_c x f_c
-    np.testing.assert_allclose(result.tau_leg_alloc, np.cross(r_c, f_c), atol=1e-12)
-    np.testing.assert_allclose(result.tau_res, tau_des - result.tau_leg_alloc, atol=1e-12)
-    # Thrusts for that residual respect their bounds.
-    rotor = propeller_residual(result.tau_res, R, params)
-    limits = params.robot.limits
-    assert np.all(rotor.thrusts >= 0) and np.all(rotor.thrusts <= limits.t_max)
-    assert rotor.thrusts.sum() <= limits.T_max + ROUND_OFF
+def test_stance_force_respects_friction_polygon_and_torque_bound(params):
+    ran = []
+
+    @PROPERTY
+    @given(case=stance_case())
+    def example(case):
+        ran.append(1)
+        f_cz_des, tau_des, r_c, R, J = case
+        result = stance_leg_force(f_cz_des, tau_des, r_c, R, J, params)
+        mu, tau_max = params.robot.limits.mu, params.robot.limits.tau_max
+        normals, ratio = friction_polygon(params.hfa.friction_polygon_sides)
+        f_c = result.f_c
+        assert result.status in (QPStatus.SOLVED, QPStatus.SKIPPED) and not result.fallback
+        assert f_c[2] == result.f_cz_cmd <= f_cz_des
+        assert np.all(normals @ f_c[:2] <= mu * f_c[2] * ratio + ROUND_OFF)  # inscribed polygon
+        assert np.linalg.norm(f_c[:2]) <= mu * f_c[2] + ROUND_OFF  # hence the true disk
+        tau_m = leg_torques(f_c, R, J)
+        assert np.max(np.abs(tau_m)) <= tau_max + ROUND_OFF
+        np.testing.assert_allclose(result.tau_m, tau_m, atol=1e-12)
+        assert np.max(np.abs(result.tau_m)) <= tau_max
+        # The largest vertical force the leg can hold with any horizontal force in the polygon: an LP
+        # (scipy HiGHS), max f_z s.t. |J^T R^T f| <= tau_max, normals . f_xy <= mu cos(pi/N) f_z.
+        JtRt = J.T @ R.T
+        A_ub = np.vstack([JtRt, -JtRt, np.hstack([normals, -mu * ratio * np.ones((len(normals), 1))])])
+        b_ub = np.concatenate([np.full(6, tau_max), np.zeros(len(normals))])
+        lp = linprog([0.0, 0.0, -1.0], A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 2 + [(0, None)], method="highs")
+        assert lp.status == 0
+        f_z_lp = -lp.fun
+        # The allocator's f_cz_max is a force it can prove feasible: at least the f_xy = 0 bound
+        # (tau_max / max |(J^T R^T)_z|), at most the LP optimum.
+        assert tau_max / np.max(np.abs(JtRt[:, 2])) * (1 - 1e-12) <= result.f_cz_max <= f_z_lp * (1 + 1e-9)
+        # Whatever f_cz it commands has a feasible horizontal force: the LP at fixed f_z is feasible.
+        fixed = linprog([0.0, 0.0], A_ub=np.vstack([JtRt[:, :2], -JtRt[:, :2], normals]),
+                        b_ub=np.concatenate([tau_max - JtRt[:, 2] * f_c[2], tau_max + JtRt[:, 2] * f_c[2],
+                                             np.full(len(normals), mu * ratio * f_c[2])]),
+                        bounds=[(None, None)] * 2, method="highs")  # fmt: skip
+        assert fixed.status == 0
+        # The documented choice (README, "Choices the paper leaves open"): scaled to 99 % of the largest
+        # vertical force with a known feasible f_xy, only when f_cz_des is above that.
+        if f_cz_des > 0.99 * result.f_cz_max:
+            assert result.f_cz_scaled and result.f_cz_cmd == pytest.approx(0.99 * result.f_cz_max, rel=1e-12)
+            assert result.status == QPStatus.SOLVED
+            # The QP still tracks the moment: no worse than the moment-free f_xy = 0 if that is feasible.
+            A, b, *_ = qp_terms(result.f_cz_cmd, tau_des, r_c, R, J)
+            if np.max(np.abs(JtRt[:, 2] * result.f_cz_cmd)) <= tau_max:
+                assert np.linalg.norm(A @ f_c[:2] + b) <= np.linalg.norm(b) + 1e-6
+        else:
+            assert not result.f_cz_scaled and result.f_cz_cmd == f_cz_des
+        if f_cz_des > f_z_lp * (1 + 1e-9):
+            assert result.f_cz_scaled  # beyond what any horizontal force allows: it must be scaled
+        # eq:tau_residual, with tau_leg_alloc = r_c x f_c
+        np.testing.assert_allclose(result.tau_leg_alloc, np.cross(r_c, f_c), atol=1e-12)
+        np.testing.assert_allclose(result.tau_res, tau_des - result.tau_leg_alloc, atol=1e-12)
+        # Thrusts for that residual respect their bounds.
+        rotor = propeller_residual(result.tau_res, R, params)
+        limits = params.robot.limits
+        assert np.all(rotor.thrusts >= 0) and np.all(rotor.thrusts <= limits.t_max)
+        assert rotor.thrusts.sum() <= limits.T_max + ROUND_OFF
+
+    example()
+    assert len(ran) >= 450, len(ran)  # examples that passed assume(): hypothesis may stop early (filter_too_much is suppressed)
 
 
-@PROPERTY
-@given(
-    case=stance_case(),
-    load=st.floats(0.01, 0.9),
-    z_moment=st.floats(-5, 5),
-    fraction=st.floats(0, 0.95),
-    angle=st.floats(-math.pi, math.pi),
-)
-def test_leg_first_when_unconstrained_optimum_is_feasible(params, case, load, z_moment, fraction, angle):
+def test_leg_first_when_unconstrained_optimum_is_feasible(params):
     """A demand the leg can meet inside its limits is met by the leg alone; the rotors stay at T_base / 3."""
-    _, _, r_c, R, J = case
-    limits = params.robot.limits
-    f_cz = load * limits.tau_max / np.max(np.abs((J.T @ R.T)[:, 2]))  # a fraction of the torque-limited force
-    _, ratio = friction_polygon(params.hfa.friction_polygon_sides)
-    f_xy = fraction * ratio * limits.mu * f_cz * np.array([math.cos(angle), math.sin(angle)])
-    f_target = np.array([f_xy[0], f_xy[1], f_cz])
-    assume(np.max(np.abs(leg_torques(f_target, R, J))) < limits.tau_max - 1e-3)
-    # tau_des whose roll/pitch part f_target realizes exactly, plus any body-z (yaw) part.
-    tau_des = np.cross(r_c, f_target) + z_moment * R[:, 2]
-    A, b, *_ = qp_terms(f_cz, tau_des, r_c, R, J)
-    np.testing.assert_allclose(np.linalg.solve(A, -b), f_xy, atol=1e-8)  # it is the unconstrained optimum
-    result = stance_leg_force(f_cz, tau_des, r_c, R, J, params)
-    assert result.status == QPStatus.SOLVED and not result.friction_bound_active and not result.torque_bound_active
-    np.testing.assert_allclose(result.f_c, f_target, atol=1e-6)
-    P = R[:, :2].T
-    np.testing.assert_allclose(P @ result.tau_leg_alloc, P @ tau_des, atol=1e-6)
-    np.testing.assert_allclose(P @ result.tau_res, 0.0, atol=1e-6)
-    rotor = propeller_residual(result.tau_res, R, params)
-    np.testing.assert_allclose(rotor.thrusts, limits.T_base / 3, atol=1e-6)
+    ran = []
+
+    @PROPERTY
+    @given(
+        case=stance_case(),
+        load=st.floats(0.01, 0.9),
+        z_moment=st.floats(-5, 5),
+        fraction=st.floats(0, 0.95),
+        angle=st.floats(-math.pi, math.pi),
+    )
+    def example(case, load, z_moment, fraction, angle):
+        _, _, r_c, R, J = case
+        limits = params.robot.limits
+        f_cz = load * limits.tau_max / np.max(np.abs((J.T @ R.T)[:, 2]))  # a fraction of the torque-limited force
+        _, ratio = friction_polygon(params.hfa.friction_polygon_sides)
+        f_xy = fraction * ratio * limits.mu * f_cz * np.array([math.cos(angle), math.sin(angle)])
+        f_target = np.array([f_xy[0], f_xy[1], f_cz])
+        assume(np.max(np.abs(leg_torques(f_target, R, J))) < limits.tau_max - 1e-3)
+        ran.append(1)
+        # tau_des whose roll/pitch part f_target realizes exactly, plus any body-z (yaw) part.
+        tau_des = np.cross(r_c, f_target) + z_moment * R[:, 2]
+        A, b, *_ = qp_terms(f_cz, tau_des, r_c, R, J)
+        np.testing.assert_allclose(np.linalg.solve(A, -b), f_xy, atol=1e-8)  # it is the unconstrained optimum
+        result = stance_leg_force(f_cz, tau_des, r_c, R, J, params)
+        assert result.status == QPStatus.SOLVED and not result.friction_bound_active and not result.torque_bound_active
+        np.testing.assert_allclose(result.f_c, f_target, atol=1e-6)
+        P = R[:, :2].T
+        np.testing.assert_allclose(P @ result.tau_leg_alloc, P @ tau_des, atol=1e-6)
+        np.testing.assert_allclose(P @ result.tau_res, 0.0, atol=1e-6)
+        rotor = propeller_residual(result.tau_res, R, params)
+        np.testing.assert_allclose(rotor.thrusts, limits.T_base / 3, atol=1e-6)
+
+    example()
+    assert len(ran) >= 450, len(ran)  # examples that passed assume(): hypothesis may stop early (filter_too_much is suppressed)
 
 
 def _disk_optimum(f_cz, tau_des, r_c, R, J, mu, tau_max, starts):
@@ -202,29 +229,36 @@ def _disk_optimum(f_cz, tau_des, r_c, R, J, mu, tau_max, starts):
     return best, A, b
 
 
-@PROPERTY
-@given(case=stance_case(max_force=400.0, zero_force=False))
-def test_stance_optimum_matches_scipy_on_exact_disk_within_polygon_error(params, case):
-    f_cz_des, tau_des, r_c, R, J = case
-    limits, sides = params.robot.limits, params.hfa.friction_polygon_sides
-    result = stance_leg_force(f_cz_des, tau_des, r_c, R, J, params)
-    assume(result.status == QPStatus.SOLVED)
-    f_cz = result.f_cz_cmd
-    # The documented bound rests on f_xy = 0 being feasible (see the allocation docstring); above
-    # that vertical force the QP is anchored on the axial force instead and the bound is not claimed.
-    assume(f_cz * np.max(np.abs((J.T @ R.T)[:, 2])) <= limits.tau_max)
-    x_disk, A, b = _disk_optimum(f_cz, tau_des, r_c, R, J, limits.mu, limits.tau_max, [np.zeros(2), result.f_c[:2]])
-    assert x_disk is not None
-    err_poly = np.linalg.norm(A @ result.f_c[:2] + b)  # ||(r_c x f_c)_rp - (tau_des)_rp|| of the polygon QP
-    err_disk = np.linalg.norm(A @ x_disk + b)
-    # The polygon is inside the disk: never better; and worse by at most the documented bound.
-    assert err_poly >= err_disk - 1e-6
-    bound = friction_polygon_moment_error_bound(sides, np.linalg.norm(A @ x_disk))
-    assert err_poly <= err_disk + bound + 1e-6
-    # Where the disk optimum lies inside the polygon's inscribed circle, both problems have the same optimum.
-    _, ratio = friction_polygon(sides)
-    if np.linalg.norm(x_disk) < ratio * limits.mu * f_cz - 1e-3:
-        np.testing.assert_allclose(result.f_c[:2], x_disk, atol=1e-4 * max(1.0, f_cz / 100))
+def test_stance_optimum_matches_scipy_on_exact_disk_within_polygon_error(params):
+    ran = []
+
+    @PROPERTY
+    @given(case=stance_case(max_force=400.0, zero_force=False))
+    def example(case):
+        f_cz_des, tau_des, r_c, R, J = case
+        limits, sides = params.robot.limits, params.hfa.friction_polygon_sides
+        result = stance_leg_force(f_cz_des, tau_des, r_c, R, J, params)
+        assume(result.status == QPStatus.SOLVED)
+        f_cz = result.f_cz_cmd
+        # The documented bound rests on f_xy = 0 being feasible (see the allocation docstring); above
+        # that vertical force the QP is anchored on the axial force instead and the bound is not claimed.
+        assume(f_cz * np.max(np.abs((J.T @ R.T)[:, 2])) <= limits.tau_max)
+        ran.append(1)
+        x_disk, A, b = _disk_optimum(f_cz, tau_des, r_c, R, J, limits.mu, limits.tau_max, [np.zeros(2), result.f_c[:2]])
+        assert x_disk is not None
+        err_poly = np.linalg.norm(A @ result.f_c[:2] + b)  # ||(r_c x f_c)_rp - (tau_des)_rp|| of the polygon QP
+        err_disk = np.linalg.norm(A @ x_disk + b)
+        # The polygon is inside the disk: never better; and worse by at most the documented bound.
+        assert err_poly >= err_disk - 1e-6
+        bound = friction_polygon_moment_error_bound(sides, np.linalg.norm(A @ x_disk))
+        assert err_poly <= err_disk + bound + 1e-6
+        # Where the disk optimum lies inside the polygon's inscribed circle, both problems have the same optimum.
+        _, ratio = friction_polygon(sides)
+        if np.linalg.norm(x_disk) < ratio * limits.mu * f_cz - 1e-3:
+            np.testing.assert_allclose(result.f_c[:2], x_disk, atol=1e-4 * max(1.0, f_cz / 100))
+
+    example()
+    assert len(ran) >= 450, len(ran)  # examples that passed assume(): hypothesis may stop early (filter_too_much is suppressed)
 
 
 def test_polygon_error_bound_is_attained_in_the_worst_direction(params):
@@ -398,9 +432,25 @@ def test_flight_allocation_gives_all_to_rotors(params):
     np.testing.assert_array_equal(flight.f_c, 0.0)
     np.testing.assert_array_equal(flight.tau_leg_alloc, 0.0)
     np.testing.assert_array_equal(flight.tau_res, tau_des)
-    np.testing.assert_allclose(flight.propeller.thrusts, propeller_residual(tau_des, R, params).thrusts, atol=1e-9)
+    # eq:prop_residual_lsq solved independently (scipy SLSQP) with M_t written from the rotor
+    # positions: column i = (R r_i) x (R e3); (.)_rp = body x and y components.
+    limits = params.robot.limits
+    r = np.array(params.robot.rotors.positions)
+    M_t = np.column_stack([np.cross(R @ r[i], R[:, 2]) for i in range(3)])
     P = R[:, :2].T
+    base = limits.T_base / 3
+    reg = params.hfa.residual_regularization
+
+    def objective(dt):
+        e = P @ (M_t @ dt) - P @ tau_des
+        return e @ e + reg * dt @ dt
+
+    res = minimize(objective, np.zeros(3), method="SLSQP", bounds=[(-base, limits.t_max - base)] * 3,
+                   constraints=[{"type": "ineq", "fun": lambda dt: limits.T_max - limits.T_base - dt.sum()}],
+                   options={"ftol": 1e-15, "maxiter": 500})  # fmt: skip
+    np.testing.assert_allclose(flight.propeller.thrusts, base + res.x, atol=1e-6)
     # 1.7 N m is within reach of the rotors: it is realized (up to the regularization bias).
+    np.testing.assert_allclose(P @ (M_t @ flight.propeller.thrusts), P @ tau_des, atol=1e-3)
     np.testing.assert_allclose(P @ flight.propeller.tau_rotor, P @ tau_des, atol=1e-3)
 
 
@@ -479,30 +529,37 @@ def propeller_case(draw):
     return draw(residual_case(max_moment=scale))
 
 
-@POLISH_PROPERTY
-@given(case=stance_case(zero_force=False))
-def test_polished_stance_qp_satisfies_kkt(case):
+def test_polished_stance_qp_satisfies_kkt():
     """The polished stance QP (friction usage y) is an exact KKT point, and ProxSuite's own y obeys the error bound to it."""
-    H, g, C, l, u, f_cz_cmd, solve_needed = _stance_qp(case)
-    assume(solve_needed)
-    x_hat, z_hat, status = _proxsuite(H, g, C, l, u, EPS_ABS)
-    assert status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-    polished = polish_qp(H, g, C, l, u, x_hat, z_hat)
-    assert polished.accepted
-    _assert_kkt(H, g, C, l, u, polished.x, polished.z)
-    assert np.all(polished.z[polished.active == 0] == 0) and np.count_nonzero(polished.active) <= 2
-    assert np.all(np.abs(C @ polished.x - np.where(polished.active > 0, u, l))[polished.active != 0] <= POLISH_PRIMAL_TOLERANCE)
-    ok, lhs, rhs = _error_bound_holds(H, g, C, l, u, x_hat, z_hat, polished.x, polished.z)
-    assert ok, (lhs, rhs)
-    # H's condition number is below ~2 here (only its scale varies with the demand), so every direction is
-    # well conditioned: ProxSuite's y is within sqrt(bound / lambda_min) of the polished one.
-    eigenvalues = np.linalg.eigvalsh(H)
-    assert eigenvalues[-1] <= 10.0 * eigenvalues[0]
-    assert np.max(np.abs(x_hat - polished.x)) <= math.sqrt(max(rhs, 0.0) / eigenvalues[0]) + 1e-12
-    # The allocator returns the polished point (exactly feasible: alpha = 1).
-    result = stance_leg_force(*case, _PARAMS)
-    assert result.status == QPStatus.SOLVED and not result.polish_failed
-    np.testing.assert_allclose(result.f_c[:2], f_cz_cmd * polished.x, rtol=0, atol=1e-9 * max(1.0, f_cz_cmd))
+    ran = []
+
+    @POLISH_PROPERTY
+    @given(case=stance_case(zero_force=False))
+    def example(case):
+        H, g, C, l, u, f_cz_cmd, solve_needed = _stance_qp(case)
+        assume(solve_needed)
+        ran.append(1)
+        x_hat, z_hat, status = _proxsuite(H, g, C, l, u, EPS_ABS)
+        assert status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        polished = polish_qp(H, g, C, l, u, x_hat, z_hat)
+        assert polished.accepted
+        _assert_kkt(H, g, C, l, u, polished.x, polished.z)
+        assert np.all(polished.z[polished.active == 0] == 0) and np.count_nonzero(polished.active) <= 2
+        assert np.all(np.abs(C @ polished.x - np.where(polished.active > 0, u, l))[polished.active != 0] <= POLISH_PRIMAL_TOLERANCE)
+        ok, lhs, rhs = _error_bound_holds(H, g, C, l, u, x_hat, z_hat, polished.x, polished.z)
+        assert ok, (lhs, rhs)
+        # H's condition number is below ~2 here (only its scale varies with the demand), so every direction is
+        # well conditioned: ProxSuite's y is within sqrt(bound / lambda_min) of the polished one.
+        eigenvalues = np.linalg.eigvalsh(H)
+        assert eigenvalues[-1] <= 10.0 * eigenvalues[0]
+        assert np.max(np.abs(x_hat - polished.x)) <= math.sqrt(max(rhs, 0.0) / eigenvalues[0]) + 1e-12
+        # The allocator returns the polished point (exactly feasible: alpha = 1).
+        result = stance_leg_force(*case, _PARAMS)
+        assert result.status == QPStatus.SOLVED and not result.polish_failed
+        np.testing.assert_allclose(result.f_c[:2], f_cz_cmd * polished.x, rtol=0, atol=1e-9 * max(1.0, f_cz_cmd))
+
+    example()
+    assert len(ran) >= 270, len(ran)  # examples that passed assume(): hypothesis may stop early (filter_too_much is suppressed)
 
 
 @POLISH_PROPERTY

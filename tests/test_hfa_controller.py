@@ -18,6 +18,7 @@ from hopopt.interface import Command, Controller, StateEstimate
 from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.models.rotors import Rotors
 from hopopt.models.so3 import rpy_to_R
+from hopopt.params import attitude_gains
 
 PROPERTY = settings(max_examples=500, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 
@@ -98,14 +99,28 @@ def test_random_states_respect_bounds_and_paper_math(controller, params, case):
         expected = Phase.FLIGHT if l >= params.robot.l0 else Phase.STANCE
     assert d["phase"] == expected
     planner = controller.planner
-    attitude = planner.attitude_moment(estimate.R, estimate.omega, int(expected))
-    np.testing.assert_allclose(d["tau_des"], attitude.tau_des, atol=1e-12)
     R = estimate.R
+    # eq:pd_attitude written out: R_des = Rz(yaw) (zero desired roll and pitch, current yaw),
+    # e_R = 1/2 vee(R_des^T R - R^T R_des), tau_b = -K_R e_R - K_omega omega on roll/pitch, the
+    # (roll, pitch) norm saturated at tau_rp_max of the phase, tau_des = R tau_b.
+    gains = attitude_gains(params, "stance" if expected == Phase.STANCE else "flight")
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    R_des = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    E = 0.5 * (R_des.T @ R - R.T @ R_des)
+    e_R = np.array([E[2, 1], E[0, 2], E[1, 0]])
+    tau_rp = -gains.K_R * e_R[:2] - gains.K_omega * estimate.omega[:2]
+    tau_rp *= min(1.0, gains.tau_rp_max / max(np.linalg.norm(tau_rp), 1e-300))
+    np.testing.assert_allclose(d["tau_des"], R @ np.r_[tau_rp, 0.0], atol=1e-9)
     if expected == Phase.STANCE:
-        leg_state = planner.leg_state(estimate.q, R)
+        # eq:system_energy and eq:push_impedance_energy with p_z = -(R fk(q))_z, the height above the foot.
+        m, g = params.robot.mass, params.robot.gravity
         h_des = params.hfa.h_des if command.h_des is None else command.h_des
-        f_cz_des = planner.vertical_force(leg_state.p_z, estimate.v[2], h_des).f_cz_des
-        assert d["f_cz_des"] == pytest.approx(f_cz_des, rel=1e-12, abs=1e-12)
+        p_z, v_z = -(R @ _LEG.fk(estimate.q))[2], estimate.v[2]
+        E_sys = 0.5 * m * v_z**2 + m * g * p_z
+        f_cz_des = max(0.0, params.hfa.k_z * (h_des - p_z) - params.hfa.b_z * v_z + params.hfa.k_E * (m * g * h_des - E_sys))
+        assert d["f_cz_des"] == pytest.approx(f_cz_des, rel=1e-9, abs=1e-9)
+        leg_state = planner.leg_state(estimate.q, R)
+        attitude = planner.attitude_moment(estimate.R, estimate.omega, int(expected))
         # eq:leg_mapping on the commanded force.
         np.testing.assert_allclose(out.tau_m, _LEG.torques(estimate.q, -R.T @ d["f_c_cmd"]), atol=1e-9)
         # Same allocation as the standalone QP on a fresh solver.

@@ -251,7 +251,18 @@ def test_leg_state_matches_leg_model(planner):
     q = planner.leg.ik([0.03, -0.02, -0.43])
     out = planner.leg_state(q, R)
     np.testing.assert_allclose(out.p_foot, [0.03, -0.02, -0.43], atol=1e-12)
-    np.testing.assert_allclose(out.J, planner.leg.jacobian(q), atol=1e-14)
+    # The Jacobian against central differences of the foot position the planner itself reports.
+    eps = 1e-6
+    J_fd = np.column_stack([(planner.leg_state(q + eps * e, R).p_foot - planner.leg_state(q - eps * e, R).p_foot) / (2 * eps)
+                            for e in np.eye(3)])  # fmt: skip
+    np.testing.assert_allclose(out.J, J_fd, atol=1e-8)
+    # p_foot satisfies the 3-RSR closure: |p_foot - k_i(q_i)| = L_lower for each chain's knee centre.
+    leg_params = planner.params.robot.leg
+    for i, azimuth in enumerate(leg_params.chain_azimuths):
+        radial = np.array([np.cos(azimuth), np.sin(azimuth), 0.0])
+        hip = leg_params.hip_radius * radial + np.array([0.0, 0.0, leg_params.hip_height])
+        knee = hip + leg_params.upper_length * (np.cos(q[i]) * radial - np.sin(q[i]) * np.array([0.0, 0.0, 1.0]))
+        assert np.linalg.norm(out.p_foot - knee) == pytest.approx(leg_params.lower_length, abs=1e-12)
     np.testing.assert_allclose(out.r_c, R @ out.p_foot, atol=1e-15)
     assert out.l == pytest.approx(np.linalg.norm(out.p_foot), rel=1e-15)
     assert out.p_z == pytest.approx(-(R @ out.p_foot)[2], rel=1e-15)

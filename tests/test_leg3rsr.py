@@ -82,9 +82,12 @@ def test_torques_are_jacobian_transpose_and_do_virtual_work(leg, f, index):
     q = leg.ik(p)
     f_leg = np.array(f)
     tau = leg.torques(q, f_leg)
-    np.testing.assert_allclose(tau, leg.jacobian(q).T @ f_leg, atol=1e-12)
-    q_dot = np.array([0.3, -0.7, 1.1])
-    assert abs(tau @ q_dot - f_leg @ (leg.jacobian(q) @ q_dot)) < 1e-10 * (1 + np.abs(f_leg).sum())
+    # Virtual work against finite-difference foot displacements (FK only, not the Jacobian):
+    # tau . dq = f_leg . (fk(q + eps dq) - fk(q - eps dq)) / (2 eps) for any joint motion dq.
+    eps = 1e-6
+    for dq in (np.array([0.3, -0.7, 1.1]), *np.eye(3)):
+        dp = (leg.fk(q + eps * dq) - leg.fk(q - eps * dq)) / (2 * eps)
+        assert tau @ dq == pytest.approx(f_leg @ dp, rel=1e-7, abs=1e-8 * (1 + np.abs(f_leg).sum()))
 
 
 def test_force_capacity_covers_touchdown_demand(leg):

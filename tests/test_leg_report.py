@@ -10,7 +10,6 @@ import pytest
 
 from hopopt.analysis.leg_report import leg_report
 from hopopt.cli import main as cli_main
-from hopopt.hfa.planner import HFAPlanner
 
 
 @pytest.fixture(scope="module")
@@ -33,14 +32,21 @@ def test_touchdown_demand_is_the_vertical_law_by_hand(report, params):
 
 
 def test_stance_rows_match_the_kinematics(report, leg, params):
+    """Each row against references built from the FK alone and the paper's vertical law written out."""
+    m, g, tau_max = params.robot.mass, params.robot.gravity, params.robot.limits.tau_max
+    k_z, k_E, h = params.hfa.k_z, params.hfa.k_E, params.hfa.h_des  # b_z multiplies v_z = 0 here
+    eps = 1e-6
     for row in report.stance:
         q = leg.ik([0, 0, -row.leg_length_m])
-        J = leg.jacobian(q)
-        assert row.jacobian_condition == pytest.approx(np.linalg.cond(J), rel=1e-12)
-        # At the capacity the most loaded motor is exactly at tau_max.
-        tau = leg.torques(q, [0, 0, -row.vertical_force_capacity_N])
-        assert np.max(np.abs(tau)) == pytest.approx(params.robot.limits.tau_max, rel=1e-12)
-        assert row.vertical_law_at_rest_N == pytest.approx(HFAPlanner(params).vertical_force(row.leg_length_m, 0.0).f_cz_des)
+        assert np.linalg.norm(leg.fk(q)) == pytest.approx(row.leg_length_m, abs=1e-12)
+        J = np.column_stack([(leg.fk(q + eps * e) - leg.fk(q - eps * e)) / (2 * eps) for e in np.eye(3)])
+        assert row.jacobian_condition == pytest.approx(np.linalg.cond(J), rel=1e-6)
+        # eq:leg_mapping with a vertical ground force F (level trunk): tau = J^T (0, 0, -F), linear in F,
+        # so the capacity is tau_max over the most loaded motor's torque per newton.
+        assert row.vertical_force_capacity_N == pytest.approx(tau_max / np.max(np.abs(J[2])), rel=1e-6)
+        # eq:push_impedance_energy at rest (v_z = 0) with p_z = l (foot below the CoM, level trunk).
+        by_hand = max(0.0, k_z * (h - row.leg_length_m) + k_E * (m * g * h - m * g * row.leg_length_m))
+        assert row.vertical_law_at_rest_N == pytest.approx(by_hand, rel=1e-12)
 
 
 def test_raibert_reach_is_the_workspace_edge(report, leg, params):

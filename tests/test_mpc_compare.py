@@ -40,8 +40,16 @@ def test_compare_writes_both_files_with_all_three_rows(runs, tmp_path):
     assert on_disk == json.loads(json.dumps(rows))
     for row in on_disk:
         assert set(ROW_KEYS) <= set(row)
-        assert row["runs"] == 2 and 0 <= row["runs_survived"] <= 2
+        # Modeled timing, 0.7 s (drop, stance, next flight): every controller survives both seeds.
+        assert row["runs"] == 2 and row["runs_survived"] == 2
         assert row["seeds"] == [0, 1] and row["scenario"] == "indoor" and row["plant"] == "srb"
+    # The table's rows are the runs': hops and the survivors counted from the logs themselves.
+    from hopopt.analysis.metrics import hop_touchdowns
+
+    for row in on_disk:
+        results = runs[row["controller"]]
+        assert row["hops"] == sum(len(hop_touchdowns(r.log)) for r in results) >= 2
+        assert row["runs_survived"] == sum(not r.log.meta["fell"] for r in results)
     table = (tmp_path / "compare.md").read_text()
     lines = [line for line in table.splitlines() if line.startswith("| ")]
     assert len(lines) == 1 + 3  # header + one row per controller

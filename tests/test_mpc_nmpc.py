@@ -97,9 +97,15 @@ def test_full_solve_converges_and_meets_every_constraint(params, rti, full, case
         assert np.all(t >= -1e-6) and np.all(t <= lim.t_max + 1e-6)
         if problem.schedule.stance[k]:
             assert f[2] >= -1e-6 and np.all(rows @ f <= 1e-5)
-            J = -(problem.torque_rows[k] @ (problem.R0 if k == 0 else problem.reference.R[k])).T
-            tau = -J.T @ plan.R[k].T @ f
-            assert np.max(np.abs(tau)) <= lim.tau_max * (1 + 1e-6)
+            # eq:leg_mapping with the leg Jacobian by central differences of the FK at the foot the
+            # problem predicts for interval k (the measured q for k = 0), not the problem's own rows.
+            q_k = est.q if k == 0 else leg.ik(problem.reference.p_foot_body[k])
+            eps = 1e-6
+            J = np.column_stack([(leg.fk(q_k + eps * e) - leg.fk(q_k - eps * e)) / (2 * eps) for e in np.eye(3)])
+            R_k = est.R if k == 0 else plan.R[k]
+            tau = -J.T @ R_k.T @ f
+            assert np.max(np.abs(tau)) <= problem.tau_bound * (1 + 1e-6) + 1e-6
+            assert problem.tau_bound <= lim.tau_max
         else:
             assert np.array_equal(f, np.zeros(3))
     # The first interval's torque with the measured q and R.

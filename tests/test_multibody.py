@@ -317,8 +317,15 @@ def test_baumgarte_correction_drives_the_knee_gap_to_zero(robot):
     gap = robot.closure_residual(q)
     gap_rate = robot.closure_jacobian(q) @ v
     np.testing.assert_allclose(closure_acceleration(robot, q, v, a), -Kp * gap - Kd * gap_rate, atol=1e-8)
+    # Independently of Pinocchio's constraint acceleration: the gap's second derivative by central
+    # differences along q(t) = integrate(q, t v + t^2 a / 2), which has velocity v and acceleration a at t = 0.
+    h = 1e-4
+    gap_at = lambda t: robot.closure_residual(pin.integrate(model, q, t * v + 0.5 * t * t * a))  # noqa: E731
+    gap_fd = (gap_at(h) - 2 * gap_at(0.0) + gap_at(-h)) / h**2
+    rate_fd = (gap_at(h) - gap_at(-h)) / (2 * h)
+    np.testing.assert_allclose(rate_fd, gap_rate, rtol=1e-5, atol=1e-7)  # O(h^2) truncation
+    np.testing.assert_allclose(gap_fd, -Kp * gap - Kd * gap_rate, atol=1e-4 * (1 + np.abs(Kd * gap_rate).max()))
     # The property returns fresh copies: the gains set above did not leak into the robot.
-    assert robot.constraint_models[0] == pin.RigidConstraintModel(robot.constraint_models[0])
     fresh = robot.constraint_models
     datas = robot.create_constraint_datas(fresh)
     pin.initConstraintDynamics(model, data, fresh, datas)

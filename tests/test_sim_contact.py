@@ -134,38 +134,45 @@ def _random_spd(rng_values):
     return A @ A.T + 0.05 * np.eye(3)
 
 
-@settings(max_examples=200, deadline=None)
-@given(
-    st.lists(st.floats(-1, 1), min_size=9, max_size=9),
-    st.lists(st.floats(-3, 3), min_size=3, max_size=3),
-    st.floats(0.05, 1.5),
-)
-def test_plastic_impact_properties(W_values, u_values, mu):
-    """Impulse in the friction cone, no normal rebound, never energy gain, stick when it can."""
-    W = _random_spd(W_values)
-    u_minus = np.array(u_values)
-    n = np.array([0.0, 0.0, 1.0])
-    u_minus[2] = -abs(u_minus[2]) - 0.1  # approaching
-    result = plastic_impact(W, u_minus, n, mu)
-    P = result.impulse
-    if result.painleve:
-        return
-    P_n = P @ n
-    P_t = P - P_n * n
-    assert P_n >= -1e-12
-    assert np.linalg.norm(P_t) <= mu * P_n * (1 + 1e-9) + 1e-12
-    assert abs(result.u_plus @ n) < 1e-9
-    # Kinetic energy change of the impact: P . u_minus + 1/2 P^T W P <= 0.
-    assert P @ u_minus + 0.5 * P @ W @ P <= 1e-10
-    if not result.sliding:
-        assert np.linalg.norm(result.u_plus) < 1e-8
-    else:
-        u_t = result.u_plus - (result.u_plus @ n) * n
-        # Friction impulse opposes the post-impact slip (maximal dissipation direction).
-        assert np.allclose(result.slip_direction, u_t / np.linalg.norm(u_t), atol=1e-8)
-        stick = -np.linalg.solve(W, u_minus)
-        s_n = stick @ n
-        assert s_n < 0 or np.linalg.norm(stick - s_n * n) > mu * s_n
+def test_plastic_impact_properties():
+    """Impulse in the friction cone, no normal rebound, never energy gain, stick when it can; the Painleve branch (no check) stays rare."""
+    checked = []
+
+    @settings(max_examples=200, deadline=None, derandomize=True)
+    @given(
+        st.lists(st.floats(-1, 1), min_size=9, max_size=9),
+        st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+        st.floats(0.05, 1.5),
+    )
+    def example(W_values, u_values, mu):
+        W = _random_spd(W_values)
+        u_minus = np.array(u_values)
+        n = np.array([0.0, 0.0, 1.0])
+        u_minus[2] = -abs(u_minus[2]) - 0.1  # approaching
+        result = plastic_impact(W, u_minus, n, mu)
+        P = result.impulse
+        if result.painleve:
+            return
+        checked.append(1)
+        P_n = P @ n
+        P_t = P - P_n * n
+        assert P_n >= -1e-12
+        assert np.linalg.norm(P_t) <= mu * P_n * (1 + 1e-9) + 1e-12
+        assert abs(result.u_plus @ n) < 1e-9
+        # Kinetic energy change of the impact: P . u_minus + 1/2 P^T W P <= 0.
+        assert P @ u_minus + 0.5 * P @ W @ P <= 1e-10
+        if not result.sliding:
+            assert np.linalg.norm(result.u_plus) < 1e-8
+        else:
+            u_t = result.u_plus - (result.u_plus @ n) * n
+            # Friction impulse opposes the post-impact slip (maximal dissipation direction).
+            assert np.allclose(result.slip_direction, u_t / np.linalg.norm(u_t), atol=1e-8)
+            stick = -np.linalg.solve(W, u_minus)
+            s_n = stick @ n
+            assert s_n < 0 or np.linalg.norm(stick - s_n * n) > mu * s_n
+
+    example()
+    assert len(checked) >= 190, len(checked)  # of 200: the properties were checked, not skipped
 
 
 # --------------------------------------------------------------------------- #

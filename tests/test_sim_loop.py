@@ -165,8 +165,18 @@ def test_summary_and_figures(params, tmp_path):
     assert summary["peak_compression_mm"] == pytest.approx(1e3 * np.max(params.robot.l0 - log["leg_length"][contact]))
     assert summary["hop_period_mean_s"] == pytest.approx(np.mean(np.diff(touchdowns)))
     assert summary["vel_rmse_mps"]["x"] == pytest.approx(math.sqrt(np.mean(log["v_x"] ** 2)))
-    assert summary["roll_range_deg"][0] <= summary["roll_range_deg"][1]
-    assert 0.5 < summary["apex_height_mean_m"] < 0.9
+    # Attitude metrics recomputed from the logged rotation matrices (ZYX roll/pitch from R, not the log's angles).
+    R = log["R"]
+    roll, pitch = np.degrees(np.arctan2(R[:, 2, 1], R[:, 2, 2])), np.degrees(-np.arcsin(R[:, 2, 0]))
+    assert summary["roll_range_deg"] == pytest.approx([roll.min(), roll.max()], abs=1e-9)
+    assert summary["pitch_range_deg"] == pytest.approx([pitch.min(), pitch.max()], abs=1e-9)
+    assert summary["roll_std_deg"] == pytest.approx(np.std(roll), abs=1e-9)
+    # Apex: the highest CoM between each liftoff and the next touchdown, above the flat floor (z = 0).
+    events = [(e.t, e.name) for e in log.events if e.name in ("touchdown", "liftoff")]
+    apexes = [log["p_z"][(log["t"] > a) & (log["t"] < b)].max()
+              for (a, na), (b, nb) in zip(events, events[1:]) if na == "liftoff" and nb == "touchdown"]  # fmt: skip
+    assert len(apexes) >= 2 and summary["apex_height_mean_m"] == pytest.approx(np.mean(apexes), rel=1e-12)
+    assert abs(summary["apex_height_mean_m"] - params.hfa.h_des) < 0.15  # the vertical law aims at h_des
     assert summary["fell"] is False and summary["fall_time_s"] is None
     assert summary["events"]["touchdown"] == len(log.events_named("touchdown"))
     assert summary["timing_mode"] == "modeled"

@@ -15,7 +15,7 @@ from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.sim import ContactLaw, ContactMode, ControllerOff, Terrain, simulate
 from hopopt.sim.actuators import Actuators, thrust_lag_exact
 from hopopt.sim.contact import ContactFrame
-from hopopt.sim.plant import SPIN_REGULARIZATION, InitialCondition, SRBPlant
+from hopopt.sim.plant import SLIP_REGULARIZATION, SPIN_REGULARIZATION, InitialCondition, SRBPlant
 
 
 def _flat(law):
@@ -81,7 +81,7 @@ def test_energy_conserved_bouncing_on_undamped_floor(params, tmp_path):
 class _Reference:
     """The SRB plant equations written out directly (numpy, paper's eq:srb_wrench/trans/rot, KKT contact)."""
 
-    def __init__(self, params, u, mode, frame=None, law=None, joint_spring=(0.0, np.zeros(3))):
+    def __init__(self, params, u, mode, frame=None, law=None, joint_spring=(0.0, np.zeros(3)), s_ref=None):
         r = params.robot
         self.leg = Leg3RSR(params)
         self.m, self.g, self.I, self.J_m = r.mass, r.gravity, np.array(r.inertia), r.leg.motor_armature
@@ -92,6 +92,24 @@ class _Reference:
         self.tau_t = r.rotors.time_constant
         self.u, self.mode, self.frame, self.law = u, mode, frame, law
         self.k_spring, self.q_rest = joint_spring
+        self.s_ref = None if s_ref is None else np.asarray(s_ref, dtype=float)
+
+    def foot(self, y):
+        """Foot position (W): p + R p_foot(q)."""
+        return y[0:3] + y[6:15].reshape(3, 3) @ self.leg.fk(y[18:21])
+
+    def foot_velocity(self, y):
+        """Foot velocity (W): v + R (omega x p_foot + dp_foot/dq qd), the Jacobian by central differences of FK."""
+        R, w, q, qd = y[6:15].reshape(3, 3), y[15:18], y[18:21], y[21:24]
+        eps = 1e-6
+        J = np.column_stack([(self.leg.fk(q + eps * e) - self.leg.fk(q - eps * e)) / (2 * eps) for e in np.eye(3)])
+        return y[3:6] + R @ (np.cross(w, self.leg.fk(q)) + J @ qd)
+
+    def _slip_direction(self, u_t):
+        """Unit slip direction; with s_ref given, regularized as the plant documents ((u_t + eps s_ref) / |.|)."""
+        if self.s_ref is not None:
+            u_t = u_t + SLIP_REGULARIZATION * self.s_ref
+        return u_t / np.linalg.norm(u_t)
 
     def contact_force(self, y):
         p, v, R, w, q, qd, thrust = y[0:3], y[3:6], y[6:15].reshape(3, 3), y[15:18], y[18:21], y[21:24], y[24:27]
@@ -128,6 +146,23 @@ class _Reference:
         elif self.mode is ContactMode.RIGID_STICK:
             e = foot - self.frame.anchor
             f = np.linalg.solve(W, -200.0 * u_foot - 1e4 * e - a0)  # the plant's Baumgarte rate, 100 rad/s
+        elif self.mode is ContactMode.RIGID_SLIP:
+            # Normal constraint with the same Baumgarte law, f = f_n (n - mu s): solve n . a_foot for f_n.
+            n = self.frame.normal
+            e = foot - self.frame.anchor
+            u_t = u_foot - (u_foot @ n) * n
+            d = n - self.law.mu * self._slip_direction(u_t)
+            f_n = (-200.0 * (n @ u_foot) - 1e4 * (n @ e) - n @ a0) / (n @ W @ d)
+            f = f_n * d
+        elif self.mode is ContactMode.COMPLIANT_STICK:
+            # Hunt-Crossley normal force, tangential constraint (Baumgarte) for the two tangential components.
+            n, T = self.frame.normal, self.frame.tangents.T
+            e = foot - self.frame.anchor
+            d = -(n @ e)
+            d_dot = -n @ u_foot
+            f_n = max(0.0, self.law.stiffness * max(d, 0.0) + self.law.damping * max(d, 0.0) * d_dot)
+            rhs = -200.0 * (T.T @ u_foot) - 1e4 * (T.T @ e) - T.T @ (a0 + W @ (f_n * n))
+            f = f_n * n + T @ np.linalg.solve(T.T @ W @ T, rhs)
         elif self.mode is ContactMode.COMPLIANT_SLIP:
             n = self.frame.normal
             d = n @ (self.frame.anchor - foot)
@@ -155,8 +190,8 @@ def _run_plant(plant, state, u, duration, h):
     return state.x.copy()
 
 
-def _reference(params, x0, u, mode, duration, frame=None, law=None, joint_spring=(0.0, np.zeros(3))):
-    ref = _Reference(params, u, mode, frame, law, joint_spring)
+def _reference(params, x0, u, mode, duration, frame=None, law=None, joint_spring=(0.0, np.zeros(3)), s_ref=None):
+    ref = _Reference(params, u, mode, frame, law, joint_spring, s_ref)
     sol = solve_ivp(ref.rhs, (0.0, duration), x0, method="DOP853", rtol=1e-11, atol=1e-12)
     return sol.y[:, -1], ref
 
@@ -251,6 +286,64 @@ def test_compliant_slip_matches_reference(params, step_scale, tolerance):
     assert np.linalg.norm(plant.true_state(state).foot_velocity[0:2]) > 0.05  # still sliding: the comparison is smooth
     assert plant.step(state, u, 0.0).aux[2] > 10.0  # and loaded
     assert np.max(np.abs(x_fast - x_ref)) < tolerance
+
+
+@pytest.mark.parametrize("h, tolerance", [(5e-4, 1e-5), (1.25e-4, 1e-7)])
+def test_rigid_slip_matches_reference(params, h, tolerance):
+    """Rigid slip: normal constraint (Baumgarte) and Coulomb friction -mu f_n s, fast path vs the numpy reference.
+
+    The foot starts on its anchor with no normal velocity (a consistent state:
+    the plant's end-of-step projection onto the contact then changes nothing
+    the reference would not do) and slides at about 0.45 m/s, so the
+    direction is smooth over the 5 ms compared. At the plant's 0.5 ms sub-step
+    the error (joint rates) is 3e-6 rad/s; it falls with the fourth power of the step.
+    """
+    law = ContactLaw("rigid", mu=0.3)
+    plant = SRBPlant(params, _flat(law))
+    state = _stance_state(plant, params, law, ContactMode.RIGID_SLIP, v=(0.4, 0.2, 0.0), omega=(0.3, 0.1, 0.4))
+    # Hip torques that hold f = 40 N (n - mu s) statically (J_m qdd ~ 0): the leg stays near its pose.
+    R0, n0 = state.x[6:15].reshape(3, 3), state.frame.normal
+    u_t0 = _Reference(params, np.zeros(18), ContactMode.RIGID_SLIP, state.frame, law).foot_velocity(state.x)
+    s0 = (u_t0 - (u_t0 @ n0) * n0) / np.linalg.norm(u_t0 - (u_t0 @ n0) * n0)
+    tau = -plant.leg.jacobian(state.x[18:21]).T @ R0.T @ (40.0 * (n0 - law.mu * s0))
+    u = plant.pack_input(tau, np.array([1.0, 2.0, 0.5]))
+    # The state's own foot velocity (the reference's kinematics: the plant's step at h = 0 would
+    # report it after its projection onto the contact): remove its normal part through v.
+    ref = _Reference(params, u, ContactMode.RIGID_SLIP, state.frame, law)
+    u_foot = ref.foot_velocity(state.x)
+    state.x[3:6] -= (u_foot @ state.frame.normal) * state.frame.normal
+    u_foot = ref.foot_velocity(state.x)
+    assert abs(u_foot @ state.frame.normal) < 1e-9
+    np.testing.assert_allclose(plant.true_state(state).foot_velocity, u_foot, atol=1e-9)  # consistent: no projection
+    state.s_ref = np.array([u_foot[0], u_foot[1], 0.0]) / np.linalg.norm(u_foot[0:2])
+    x0 = state.x.copy()
+    x_ref, ref = _reference(params, x0, u, ContactMode.RIGID_SLIP, 0.005, frame=state.frame, law=law, s_ref=state.s_ref)
+    f_ref, _ = ref.contact_force(x0)
+    f_fast = plant.step(state, u, 0.0).aux[0:3]
+    assert f_fast == pytest.approx(f_ref, rel=1e-9, abs=1e-8)
+    assert f_ref[2] > 10.0 and np.linalg.norm(f_ref[:2]) == pytest.approx(law.mu * f_ref[2], rel=1e-6)  # on the cone
+    x_fast = _run_plant(plant, state, u, 0.005, h)
+    assert np.linalg.norm(plant.true_state(state).foot_velocity[0:2]) > 0.1  # still sliding
+    assert np.max(np.abs(x_fast - x_ref)) < tolerance
+
+
+def test_compliant_stick_matches_reference(params):
+    """Compliant stick: Hunt-Crossley normal force, tangential constraint, fast path vs the reference."""
+    law = ContactLaw("compliant", mu=0.9, stiffness=2e4, damping=5e3, exponent=1.0)
+    plant = SRBPlant(params, _flat(law), step_scale=0.25)
+    state = _stance_state(plant, params, law, ContactMode.COMPLIANT_STICK, v=(0.0, 0.0, -0.5), omega=(0.2, -0.1, 0.0))
+    u = plant.pack_input(np.array([3.0, 2.0, 4.0]), np.array([1.0, 1.0, 1.0]))
+    x0 = state.x.copy()
+    duration = 0.004
+    x_ref, ref = _reference(params, x0, u, ContactMode.COMPLIANT_STICK, duration, frame=state.frame, law=law)
+    f_ref, _ = ref.contact_force(x0)
+    f_fast = plant.step(state, u, 0.0).aux[0:3]
+    assert f_fast == pytest.approx(f_ref, rel=1e-9, abs=1e-8)
+    h = plant.max_step(state)
+    x_fast = _run_plant(plant, state, u, duration, duration / math.ceil(duration / h))
+    f_end = plant.step(state, u, 0.0).aux[0:3]
+    assert f_end[2] > 10.0 and np.linalg.norm(f_end[:2]) < law.mu * f_end[2]  # loaded, inside the cone: still stuck
+    assert np.max(np.abs(x_fast - x_ref)) < 1e-7
 
 
 # --------------------------------------------------------------------------- #

@@ -42,14 +42,22 @@ def test_short_scenarios_run_with_the_hfa(params, name):
 
 
 def test_slope_without_propellers(params):
-    """`--no-propellers`: rotors at zero thrust, the controller leg-only."""
-    result = simulate(
-        params, "slope", HFAController(params, propellers_enabled=False), duration=1.0, progress=False,
+    """`--no-propellers` on the 30 deg slope: the robot falls (the paper's Fig. 1: unstable), with propellers it
+    is still upright when the leg-only robot has long fallen (the full-length claim is in test_paper_scenarios)."""
+    off = simulate(
+        params, "slope", HFAController(params, propellers_enabled=False), duration=1.5, progress=False,
         propellers_enabled=False,
     )  # fmt: skip
-    assert np.all(result.log["thrust"] == 0.0)
-    assert result.meta["propellers_enabled"] is False
-    assert result.log.events_named("touchdown")
+    assert np.all(off.log["thrust"] == 0.0)
+    assert off.meta["propellers_enabled"] is False
+    assert off.log.events_named("touchdown")
+    assert off.fell and off.meta["fall_time_s"] < 1.0, off.meta["fall_time_s"]
+    # It tips down the slope: the tilt grows past 30 deg before the run stops.
+    tilt = np.degrees(np.maximum(np.abs(off.log["roll"]), np.abs(off.log["pitch"])))
+    assert tilt.max() > 30.0
+    on = simulate(params, "slope", HFAController(params), duration=1.5, progress=False)
+    assert not on.fell and len(hop_touchdowns(on.log)) >= 2
+    assert np.degrees(np.maximum(np.abs(on.log["roll"]), np.abs(on.log["pitch"]))).max() < 30.0
 
 
 def test_full_indoor_run_keeps_hopping(params):

@@ -59,7 +59,7 @@ def rodrigues_reference(w):
     return E
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(vectors, vectors)
 def test_hat_vee(w, x):
     W = so3.hat(w)
@@ -69,7 +69,7 @@ def test_hat_vee(w, x):
     np.testing.assert_array_equal(so3.hat_np(w), W)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(axes, angles)
 def test_exp_log_round_trip(axis, theta):
     w = theta * axis  # |w| < pi, so log(exp(w)) = w exactly
@@ -80,7 +80,7 @@ def test_exp_log_round_trip(axis, theta):
     np.testing.assert_allclose(so3.log(R), w, rtol=0, atol=1e-10)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(axes, angles)
 def test_log_exp_round_trip_on_matrices(axis, theta):
     # From the matrix side: exp(log(R)) = R for any R, including near theta = pi
@@ -97,7 +97,7 @@ def test_log_at_pi_is_either_sign():
         assert min(np.linalg.norm(w - math.pi * axis), np.linalg.norm(w + math.pi * axis)) < 1e-12
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(axes, angles)
 def test_exp_np_matches_casadi(axis, theta):
     w = theta * axis
@@ -118,7 +118,7 @@ rpy_angles = st.tuples(
 ).map(np.array)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(rpy_angles)
 def test_rpy_round_trip_and_elementary_product(rpy):
     R = so3.rpy_to_R(rpy)
@@ -135,7 +135,7 @@ def test_attitude_error_pure_roll():
         np.testing.assert_allclose(e_R, [math.sin(a), 0.0, 0.0], rtol=0, atol=1e-15)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100, deadline=None, derandomize=True)
 @given(axes, st.floats(min_value=0.0, max_value=3.1), rpy_angles)
 def test_attitude_error_is_sin_theta_axis(axis, theta, rpy):
     # For R_des^T R = exp(theta axis): R_des^T R - R^T R_des = 2 sin(theta) hat(axis).
@@ -155,7 +155,7 @@ def test_project_to_so3_removes_drift():
     np.testing.assert_allclose(P, R, atol=5e-6)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100, deadline=None, derandomize=True)
 @given(axes, generic)
 def test_quaternion_order_against_pinocchio(axis, theta):
     q_wxyz = np.concatenate([[math.cos(theta / 2)], math.sin(theta / 2) * axis])
