@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from hopopt.fileio import write_text_atomically
-from hopopt.viz.scene import ReplayScene
+from hopopt.viz.scene import ReplayScene, align_z as _align_z
 
 __all__ = ["replay_html", "write_replay_html", "RecordingWindow", "ROBOT_PATH"]
 
@@ -55,18 +55,6 @@ def _transform(R: np.ndarray | None = None, p=None, scale=None) -> np.ndarray:
     if p is not None:
         T[:3, 3] = p
     return T
-
-
-def _align_z(v: np.ndarray) -> np.ndarray:
-    """A rotation taking e_z to the direction of v (identity for a zero vector)."""
-    norm = float(np.linalg.norm(v))
-    if norm < 1e-12:
-        return np.eye(3)
-    z = v / norm
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
 
 
 def _color(rgba) -> int:

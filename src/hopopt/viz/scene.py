@@ -443,3 +443,15 @@ def build_scene(
         arrows=tuple(arrows), cones=tuple(cones), target=target, target_visible=target_visible, com=com,
         stance=stance, ground=ground, camera_target=camera_target, robot=robot, notes=tuple(notes),
     )  # fmt: skip
+
+
+def align_z(v: np.ndarray) -> np.ndarray:
+    """A rotation taking e_z to the direction of v (identity for a zero vector)."""
+    norm = float(np.linalg.norm(v))
+    if norm < 1e-12:
+        return np.eye(3)
+    z = v / norm
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])

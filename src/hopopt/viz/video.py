@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hopopt.viz.scene import align_z as _align_z
 from hopopt.viz.scene import ReplayScene
 
 __all__ = ["VideoResult", "write_video", "render_frames", "VIDEO_FORMATS"]
@@ -81,17 +82,6 @@ def _sphere(radius: float) -> tuple[list[np.ndarray], bool]:
         for j in range(SPHERE_SEGMENTS):
             faces.append(np.array([P[i, j], P[i + 1, j], P[i + 1, j + 1], P[i, j + 1]]))
     return faces, True
-
-
-def _align_z(v: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    if n < 1e-12:
-        return np.eye(3)
-    z = v / n
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
 
 
 def _arrow_faces(start, vector, radius) -> list[np.ndarray]:
