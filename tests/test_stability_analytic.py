@@ -50,7 +50,8 @@ from hopopt.interface import Command, StateEstimate
 from hopopt.models import so3
 from hopopt.sim.actuators import Actuators
 from hopopt.sim.contact import ContactFrame, ContactMode
-from hopopt.sim.integrator import ControllerOff, HybridIntegrator, IntegratorSettings
+from hopopt.sim.integrator import HybridIntegrator, IntegratorSettings
+from hopopt.sim.loop import ControllerOff
 from hopopt.sim.plant import NC, NU, NX, HybridState, InitialCondition
 
 HFA = functools.partial(make_controller, "hfa")

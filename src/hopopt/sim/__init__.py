@@ -7,7 +7,8 @@ The simulator imports no controller.
 """
 
 from hopopt.sim.contact import ContactLaw, ContactMode, Patch, Terrain
-from hopopt.sim.integrator import ControllerOff, HybridIntegrator, IntegratorSettings, SimResult, simulate
+from hopopt.sim.integrator import HybridIntegrator, IntegratorSettings
+from hopopt.sim.loop import ControllerOff, SimResult, simulate
 from hopopt.sim.log import EventRecord, RunLog
 from hopopt.sim.scenario import Scenario, ScenarioError, load_scenario
 

@@ -1,7 +1,7 @@
 """One hop of the closed loop from an apex to the next apex (the step of the apex-to-apex return map).
 
 `HopSimulator(params, controller).run(x0, v_des)` runs the sampled-data loop
-of `hopopt.sim.integrator.simulate` on the SRB plant from a full plant state
+of `hopopt.sim.loop.simulate` on the SRB plant from a full plant state
 x0 at an apex (v_z = 0, flight) until the next apex after a stance, and
 returns a `HopRecord`. The setting is the one of the orbit analysis: ideal
 sensing (the `Estimator` with the "ideal" preset: the estimate is the true
@@ -72,7 +72,8 @@ from hopopt.interface import Command, Controller
 from hopopt.params import Params
 from hopopt.sim.actuators import Actuators
 from hopopt.sim.contact import ContactMode, TerrainField
-from hopopt.sim.integrator import HybridIntegrator, IntegratorSettings, _FallDetector
+from hopopt.sim.integrator import HybridIntegrator, IntegratorSettings
+from hopopt.sim.loop import _FallDetector
 from hopopt.sim.log import EventRecord
 from hopopt.sim.plant import NX, HybridState, InitialCondition, PlantError, make_plant
 from hopopt.sim.scenario import load_scenario

@@ -2,7 +2,7 @@
 
 For one phase ("flight", "stance") and one axis ("roll", "pitch") the loop
 is modelled as the controller and the SRB plant close it in the simulator
-(`hopopt.sim.integrator.simulate`), in its linear region:
+(`hopopt.sim.loop.simulate`), in its linear region:
 
 * **Controller**: the PD of `eq:pd_attitude` about upright,
   u_k = -K_R theta_k - K_omega omega_k (N m), gains from
