@@ -163,3 +163,16 @@ def test_compare_a_user_controller_on_two_workers_equals_in_process(tmp_path, mo
         impulses.append(float(np.sum(thrust) * 0.002))  # each tick's applied thrust held for its 2 ms
     assert two[1]["thrust_impulse_Ns"] == pytest.approx(np.mean(impulses), rel=1e-9)
     assert two[1]["compute_latency_us_median"] == 0.0  # it declares no timing model
+
+
+def test_every_file_of_a_run_gets_the_same_permissions(tmp_path):
+    """log.npz and params.json are written through temporary files too: they get a new file's mode, like the rest."""
+    import os
+    import stat
+
+    assert cli_main(["run", "indoor", "--duration", "0.1", "--out", str(tmp_path), "--no-progress"]) == 0
+    umask = os.umask(0o022)
+    os.umask(umask)
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir() if p.is_file()}
+    assert {"log.npz", "params.json", "summary.json"} <= set(modes)
+    assert set(modes.values()) == {0o666 & ~umask}, modes

@@ -51,13 +51,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from hopopt.analysis.metrics import hop_touchdowns, timing_counts
-from hopopt.fileio import write_bytes_atomically
+from hopopt.fileio import mkstemp_public, write_bytes_atomically
 from hopopt.sim.log import RunLog
 
 __all__ = ["compare_runs", "ROW_KEYS", "DEADLINE_US", "row_for_runs", "markdown_table"]
@@ -261,7 +260,7 @@ def _overlay(logs_by_name: dict[str, RunLog], out_dir: Path) -> list[Path]:
         fig.suptitle(f"{figure_name}: {first.get('scenario')} / {first.get('plant')} / seed {first.get('seed')}")
         fig.tight_layout()
         path = out_dir / f"{figure_name}.png"
-        descriptor, temporary = tempfile.mkstemp(prefix=f".{figure_name}.", suffix=".png", dir=out_dir)
+        descriptor, temporary = mkstemp_public(prefix=f".{figure_name}.", suffix=".png", dir=out_dir)
         os.close(descriptor)
         try:
             fig.savefig(temporary, dpi=120)

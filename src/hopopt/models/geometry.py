@@ -40,7 +40,6 @@ frame; a cylinder's axis is its local z, centred on the shape frame origin
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from hopopt.fileio import mkstemp_public
 
 __all__ = ["EventRecord", "RunLog", "LogBuilder"]
 
@@ -82,7 +83,7 @@ class RunLog:
         arrays = {_SIGNAL_PREFIX + name: a for name, a in self._signals.items()}
         arrays["meta_json"] = np.array(json.dumps(self.meta, default=_json_default))
         arrays["events_json"] = np.array(json.dumps([asdict(e) for e in self.events], default=_json_default))
-        descriptor, temporary = tempfile.mkstemp(prefix=".log.", suffix=".npz", dir=path.parent)
+        descriptor, temporary = mkstemp_public(prefix=".log.", suffix=".npz", dir=path.parent)
         try:
             with os.fdopen(descriptor, "wb") as stream:
                 np.savez_compressed(stream, **arrays)

@@ -26,13 +26,12 @@ import json
 import math
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from hopopt.fileio import write_text_atomically
+from hopopt.fileio import mkstemp_public, write_text_atomically
 from hopopt.sweep.store import ResultStore
 
 __all__ = ["wilson_interval", "make_report", "ReportOutputs", "DEFAULT_METRICS", "MAX_LEVELS"]
@@ -95,7 +94,7 @@ def _slug(text: str) -> str:
 
 def _save(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = mkstemp_public(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=130, format=path.suffix[1:])

@@ -22,14 +22,13 @@ read ``rows/`` too (its files may differ in columns: use
 from __future__ import annotations
 
 import os
-import tempfile
 import time
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from hopopt.fileio import write_bytes_atomically, write_json_atomically
+from hopopt.fileio import mkstemp_public, write_bytes_atomically, write_json_atomically
 
 __all__ = ["ResultStore", "rows_to_table", "DONE_STATUSES"]
 
@@ -57,7 +56,7 @@ def rows_to_table(rows: list[dict], first: tuple[str, ...] = _FIRST) -> pa.Table
 
 def _write_table_atomically(table: pa.Table, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = mkstemp_public(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         pq.write_table(table, tmp)

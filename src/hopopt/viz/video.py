@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from hopopt.fileio import mkstemp_public
 from hopopt.viz.scene import align_z as _align_z
 from hopopt.viz.scene import ReplayScene
 
@@ -236,7 +236,7 @@ def write_video(scene: ReplayScene, path: str | Path, width: int = 1280, height:
         raise ValueError(f"video format must be one of {', '.join(VIDEO_FORMATS)} (got {format!r} from {path.name})")
     width, height = _check_size(width, height)
     path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".{format}", dir=path.parent)
+    descriptor, temporary = mkstemp_public(prefix=f".{path.stem}.", suffix=f".{format}", dir=path.parent)
     os.close(descriptor)
     count = 0
     try:

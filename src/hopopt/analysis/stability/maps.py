@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from functools import partial
@@ -37,7 +36,7 @@ from typing import Callable
 import numpy as np
 
 from hopopt.analysis.stability.orbit import _check_workers
-from hopopt.fileio import write_json_atomically
+from hopopt.fileio import mkstemp_public, write_json_atomically
 from hopopt.params import ParameterError, Params, resolve_path, scalar_path_value, with_values
 
 __all__ = ["MapAxis", "MapResult", "QUANTITIES", "parse_axis", "parameter_map", "save_map_figures"]
@@ -335,7 +334,7 @@ def save_map_figures(result: MapResult, out_dir, stem: str = "map") -> list[Path
     staged = []
     try:
         for ext in ("png", "pdf"):
-            fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{stem}.", suffix=f".{ext}")
+            fd, tmp = mkstemp_public(dir=out, prefix=f".{stem}.", suffix=f".{ext}")
             os.close(fd)
             staged.append((Path(tmp), out / f"{stem}.{ext}"))
             fig.savefig(tmp, dpi=150, format=ext)

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from hopopt.fileio import mkstemp_public
 from hopopt.analysis.stability.margins import LoopMargins, frequency_grid_hz, loop_frequency_response
 
 __all__ = ["save_margin_figures"]
@@ -131,7 +131,7 @@ def save_margin_figures(results: dict, out_dir, stem: str = "margins") -> list[P
         for kind, draw in (("bode", _bode), ("nyquist", _nyquist)):
             fig = draw(lines)
             for fmt in _FORMATS:
-                fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{stem}_{kind}.", suffix=f".{fmt}.tmp")
+                fd, tmp = mkstemp_public(dir=out_dir, prefix=f".{stem}_{kind}.", suffix=f".{fmt}.tmp")
                 os.close(fd)
                 staged.append((tmp, out_dir / f"{stem}_{kind}.{fmt}"))
                 fig.savefig(tmp, format=fmt, dpi=150)
