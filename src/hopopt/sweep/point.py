@@ -176,74 +176,11 @@ class RunPoint:
 # --------------------------------------------------------------------------- #
 
 
-@dataclass(frozen=True)
-class _FallbackControllerSpec:
-    """`hopopt.experiment.ControllerSpec` until it exists: a built-in name or `package.module:factory`,
-    with settings overrides for the MPC baselines (`mpc.toml` paths)."""
-
-    name: str
-    overrides: tuple[tuple[str, object], ...] = ()
-
-    def check(self) -> None:
-        from hopopt.experiment import CONTROLLERS
-
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"controller must be a non-empty name (got {self.name!r})")
-        if ":" in self.name:
-            self._factory()
-            return
-        if self.name not in CONTROLLERS:
-            raise ValueError(f"unknown controller {self.name!r}; choose one of {', '.join(CONTROLLERS)} or give package.module:factory")
-        self._settings()
-
-    def _factory(self):
-        import importlib
-
-        module_name, _, attr = self.name.partition(":")
-        try:
-            factory = getattr(importlib.import_module(module_name), attr)
-        except (ImportError, AttributeError) as err:
-            raise ValueError(f"controller {self.name!r}: cannot import ({err})") from None
-        if not callable(factory):
-            raise ValueError(f"controller {self.name!r}: {attr} is not callable")
-        if self.overrides:
-            raise ValueError(f"controller.{self.overrides[0][0]}: controller {self.name!r} takes no settings overrides")
-        return factory
-
-    def _settings(self):
-        if self.name in ("mpc", "nmpc", "nmpc-full"):
-            from hopopt.mpc import load_settings, with_overrides
-
-            return with_overrides(load_settings(), dict(self.overrides)) if self.overrides else None
-        if self.overrides:
-            raise ValueError(f"controller.{self.overrides[0][0]}: the {self.name} controller has no settings file "
-                             "(its gains are parameters: use hfa.* paths)")
-        return None
-
-    def __call__(self, params):
-        from hopopt.experiment import make_controller
-        from hopopt.interface import Controller
-
-        if ":" in self.name:
-            controller = self._factory()(params)
-            if not isinstance(controller, Controller):
-                raise ValueError(f"controller {self.name!r}: the factory returned a {type(controller).__name__}, not a Controller")
-            return controller
-        settings = self._settings()
-        if settings is not None:
-            from hopopt.mpc import make_controller as make_baseline
-
-            return make_baseline(self.name.replace("-", "_"), params, settings)
-        return make_controller(self.name, params)
-
-
 def controller_spec(name: str, overrides: tuple[tuple[str, object], ...] = ()):
-    """A picklable controller recipe with `.check()` (ValueError naming the bad key) and
-    `(params) -> Controller`: `hopopt.experiment.ControllerSpec` when it exists, else a fallback."""
-    try:
-        from hopopt.experiment import ControllerSpec
-    except ImportError:
-        return _FallbackControllerSpec(name, tuple(overrides))
+    """The picklable controller recipe of a run: `hopopt.experiment.ControllerSpec` (`.check()`
+    raises ValueError naming the bad key; `(params) -> Controller`)."""
+    from hopopt.experiment import ControllerSpec
+
     return ControllerSpec(name, tuple(overrides))
 
 
@@ -269,11 +206,7 @@ def controller_resolution(name: str, overrides: tuple[tuple[str, object], ...] =
     """Canonical JSON of what the controller will be built with besides `Params`: the name, the
     resolved settings (MPC) and compute timing, as this installation resolves them."""
     spec = controller_spec(name, overrides)
-    payload = {"name": name}
-    for attr in ("settings", "timing"):
-        method = getattr(spec, attr, None)
-        if callable(method):
-            payload[attr] = _as_json_tree(method())
+    payload = {"name": name, "settings": _as_json_tree(spec.settings()), "timing": _as_json_tree(spec.timing())}
     return canonical_json(payload)
 
 
