@@ -265,17 +265,23 @@ def _survival_figure(out: Path, lv: _Levels, status, ctrl, controllers) -> Path:
         p, lo, hi = np.array(p), np.array(lo), np.array(hi)
         xs = x_positions + (j - (len(controllers) - 1) / 2) * width
         ax.errorbar(xs, p, yerr=[np.clip(p - lo, 0, None), np.clip(hi - p, 0, None)], marker="o", capsize=3, label=c)
-    _mark_nominal_1d(ax, lv, x_positions)
     ax.set_ylim(-0.03, 1.03)
+    return _finish_1d(fig, ax, lv, x_positions, "survival probability", f"survival vs {lv.path} (Wilson 95 % intervals)",
+                      out / f"survival_{_slug(lv.path)}.png")
+
+
+def _finish_1d(fig, ax, lv: _Levels, x_positions, ylabel: str, title: str, path: Path) -> Path:
+    """The nominal mark, labels, categorical ticks, grid and legend of a one-axis figure; saved to path."""
+    _mark_nominal_1d(ax, lv, x_positions)
     ax.set_xlabel(lv.path + (" (bin centers)" if lv.binned else ""))
-    ax.set_ylabel("survival probability")
+    ax.set_ylabel(ylabel)
     if not lv.numeric:
         ax.set_xticks(x_positions, [str(v) for v in lv.values])
-    ax.set_title(f"survival vs {lv.path} (Wilson 95 % intervals)")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    return _save(fig, out / f"survival_{_slug(lv.path)}.png")
+    return _save(fig, path)
 
 
 def _mark_nominal_1d(ax, lv: _Levels, x_positions) -> None:
@@ -381,13 +387,5 @@ def _metric_figure(out: Path, metric: str, lv: _Levels, rows, status, ctrl, cont
             hi.append(np.percentile(sel, 90) if sel.size else np.nan)
         line = ax.plot(x_positions, mean, marker="o", label=c)[0]
         ax.fill_between(x_positions, lo, hi, color=line.get_color(), alpha=0.2)
-    _mark_nominal_1d(ax, lv, x_positions)
-    ax.set_xlabel(lv.path + (" (bin centers)" if lv.binned else ""))
-    ax.set_ylabel(metric)
-    if not lv.numeric:
-        ax.set_xticks(x_positions, [str(v) for v in lv.values])
-    ax.set_title(f"{metric} vs {lv.path} (mean, 10-90 % band)")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    return _save(fig, out / f"metric_{_slug(metric)}__{_slug(lv.path)}.png")
+    return _finish_1d(fig, ax, lv, x_positions, metric, f"{metric} vs {lv.path} (mean, 10-90 % band)",
+                      out / f"metric_{_slug(metric)}__{_slug(lv.path)}.png")
