@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 import sys
-from pathlib import Path
 
+from hopopt.fileio import check_output_file
 from hopopt.params import load
 
 
@@ -31,10 +31,8 @@ def ground_from_scenario(scenario_ref: str, params):
 
 
 def _export(args) -> int:
+    out = check_output_file(args.out, flag="--out")  # before loading anything
     params = load(args.config)
-    out = Path(args.out)
-    if out.is_dir():
-        raise ValueError(f"--out {out}: is a folder; give a file path")
     if args.format == "mjcf":
         from hopopt.models.mjcf import write_mjcf
 
@@ -58,10 +56,12 @@ def _export(args) -> int:
 
 def add_parser(sub) -> None:
     """Register `hopopt export` on the CLI's sub-parsers."""
-    p = sub.add_parser("export", help="write the robot as MJCF (MuJoCo) or URDF, identical to the Pinocchio model")
-    p.add_argument("format", choices=("mjcf", "urdf"))
-    p.add_argument("--out", required=True, help="output file (.xml for MJCF, .urdf)")
-    p.add_argument("--config", default=None, help="parameter file (default: packaged)")
+    p = sub.add_parser("export", help="write the robot as MJCF (MuJoCo) or URDF",
+                       description="Write the robot as MJCF (MuJoCo) or URDF, identical to the Pinocchio model.")
+    p.add_argument("format", choices=("mjcf", "urdf"),
+                   help="mjcf: MuJoCo XML with the loops closed by equality/connect; urdf: open tree + <hopopt:closed_loop>")
+    p.add_argument("--out", required=True, metavar="FILE", help="output file (.xml for MJCF, .urdf) in an existing folder")
+    p.add_argument("--config", default=None, metavar="FILE", help="parameter TOML file (default: the packaged pro_omega2.toml)")
     p.add_argument("--ground", default=None, metavar="SCENARIO",
                    help="MJCF: add a floor with the friction and slope of this scenario (name or TOML path)")
     p.set_defaults(func=_export)

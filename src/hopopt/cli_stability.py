@@ -13,24 +13,16 @@ import os
 import sys
 from pathlib import Path
 
-from hopopt.fileio import write_json_atomically
+from hopopt.fileio import check_output_dir, check_output_file, write_json_atomically
 from hopopt.params import load
 
 
 def _check_outputs(args) -> None:
-    """--out must be (or become) a writable folder and --json a file path: checked before any computing."""
-    for flag, path, folder in (("--out", Path(args.out), True), ("--json", None if args.json is None else Path(args.json), False)):
-        if path is None:
-            continue
-        if folder and path.exists() and not path.is_dir():
-            raise ValueError(f"{flag} {path}: exists and is not a folder")
-        if not folder and path.is_dir():
-            raise ValueError(f"{flag} {path}: is a folder; give a file path")
-        parent = path if folder else path.parent
-        while not parent.exists():
-            parent = parent.parent
-        if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-            raise ValueError(f"{flag} {path}: cannot write under {parent}")
+    """--out must be (or become) a writable folder in an existing one and --json a file in an existing
+    writable folder: checked before any computing (`hopopt.fileio`; also used by `hopopt sweep`)."""
+    check_output_dir(args.out, create_parents=False, flag="--out")
+    if args.json is not None:
+        check_output_file(args.json, flag="--json")
 
 
 def _check_workers(args) -> None:
@@ -177,16 +169,18 @@ def add_parser(sub) -> None:
     from hopopt.experiment import STABILITY_CONTROLLERS
 
     p = sub.add_parser("stability", help="linearized stability: loop margins, hopping orbit, gain maps")
-    s_sub = p.add_subparsers(dest="action", required=True)
+    s_sub = p.add_subparsers(dest="action", required=True, title="actions", metavar="ACTION")
 
     def common(q, default_out):
-        q.add_argument("--config", default=None, help="parameter file (default: packaged)")
-        q.add_argument("--out", default=default_out, help=f"output folder (default: ./{default_out})")
-        q.add_argument("--json", default=None, help="also write the result as JSON to this path")
+        q.add_argument("--config", default=None, metavar="FILE", help="parameter TOML file (default: the packaged pro_omega2.toml)")
+        q.add_argument("--out", default=default_out, metavar="DIR",
+                       help=f"output folder, made if missing in an existing folder (default: ./{default_out})")
+        q.add_argument("--json", default=None, metavar="PATH", help="also write the result as JSON to this file (its folder must exist)")
         q.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     m = s_sub.add_parser("margins", help="gain/phase margins of the attitude loops (Bode, Nyquist)")
-    m.add_argument("--phase", default="both", choices=("flight", "stance", "both"))
+    m.add_argument("--phase", default="both", choices=("flight", "stance", "both"),
+                   help="the attitude loops of this phase (default: both)")
     m.add_argument("--sensing", default="realistic", choices=("ideal", "realistic"),
                    help="the delays of this sensing preset (default: realistic)")
     common(m, "stability")
@@ -197,7 +191,9 @@ def add_parser(sub) -> None:
                    help=f"{', '.join(STABILITY_CONTROLLERS)} or package.module:factory (default: hfa)")
     o.add_argument("--plant", default="srb", help="the orbit runs on the SRB plant (ideal sensing)")
     o.add_argument("--v-des", nargs=2, default=(0.0, 0.0), metavar=("VX", "VY"), help="commanded velocity, m/s, heading frame")
-    o.add_argument("--method", default="fd", choices=("fd", "analytic", "both"))
+    o.add_argument("--method", default="fd", choices=("fd", "analytic", "both"),
+                   help="return-map Jacobian: fd (central differences, any controller; default), "
+                        "analytic (the HFA only), both (compares them)")
     o.add_argument("--workers", type=int, default=None, help="local processes for the finite differences (default: all cores)")
     common(o, "stability")
     o.set_defaults(func=_orbit)
@@ -205,13 +201,16 @@ def add_parser(sub) -> None:
     g = s_sub.add_parser("map", help="phase margin or spectral radius over one or two parameters")
     g.add_argument("--x", required=True, metavar="PATH=LO:HI:N", help="e.g. hfa.K_R_flight=1:100:12")
     g.add_argument("--y", default=None, metavar="PATH=LO:HI:N", help="e.g. robot.inertia_diag[0:2]=0.03:0.09:7")
-    g.add_argument("--quantity", default="phase_margin", choices=("phase_margin", "spectral_radius"))
+    g.add_argument("--quantity", default="phase_margin", choices=("phase_margin", "spectral_radius"),
+                   help="phase_margin of one attitude loop (default; fast) or spectral_radius of the hopping orbit (slow)")
     g.add_argument("--phase", default="flight", choices=("flight", "stance"), help="loop of a phase_margin map")
     g.add_argument("--axis", default="roll", choices=("roll", "pitch"), help="loop of a phase_margin map")
-    g.add_argument("--sensing", default="realistic", choices=("ideal", "realistic"))
+    g.add_argument("--sensing", default="realistic", choices=("ideal", "realistic"),
+                   help="the delays of this sensing preset in a phase_margin map (default: realistic)")
     g.add_argument("--controller", default="hfa", metavar="NAME",
                    help=f"orbit of a spectral_radius map: {', '.join(STABILITY_CONTROLLERS)} or package.module:factory")
-    g.add_argument("--v-des", nargs=2, default=(0.0, 0.0), metavar=("VX", "VY"))
+    g.add_argument("--v-des", nargs=2, default=(0.0, 0.0), metavar=("VX", "VY"),
+                   help="commanded velocity of a spectral_radius map's orbit, m/s, heading frame (default: 0 0)")
     g.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     common(g, "stability")
     g.set_defaults(func=_map)

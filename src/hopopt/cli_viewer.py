@@ -12,6 +12,8 @@ import os
 import re
 from pathlib import Path
 
+from hopopt.fileio import check_output_file
+
 FORMATS = ("html", "mp4", "gif")
 DEFAULT_FPS = {"html": 30.0, "mp4": 30.0, "gif": 15.0}
 
@@ -43,6 +45,8 @@ def animate(run_dir, out=None, speed: float = 1.0, format: str | None = None, fp
     if not (isinstance(fps, (int, float)) and 0 < fps <= 120):
         raise ValueError(f"--fps must be in (0, 120] frames per second (got {fps!r})")
     width, height = _size(size)
+    if out is not None:
+        check_output_file(out, flag="--out")  # before the log is read
     run = load_run(run_dir)
     out = Path(out) if out is not None else run.path / f"replay.{format}"
     if out.is_dir():

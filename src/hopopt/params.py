@@ -16,7 +16,6 @@ broken rule.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
@@ -24,6 +23,8 @@ from types import MappingProxyType
 from typing import Any, Mapping
 
 import numpy as np
+
+from hopopt.fileio import read_toml
 
 __all__ = [
     "ParameterError",
@@ -491,17 +492,16 @@ def validate(data: dict, source_path: str = "<dict>") -> Params:
 def load(path: str | Path | None = None) -> Params:
     """Load and validate a parameter file (the packaged default when `path` is None).
 
-    Raises `ParameterError` naming the field and the rule for a bad file, and
-    `FileNotFoundError` for a missing one.
+    Raises `ParameterError` naming the file, the field and the rule for a bad
+    file (or the file and the reason for a folder, a binary or non-TOML file),
+    and `FileNotFoundError` for a missing one.
     """
     path = default_config_path() if path is None else Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"parameter file not found: {path}")
+    data = read_toml(path, "parameter file", ParameterError)
     try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ParameterError(f"file {path}: not valid TOML ({err})") from None
-    return validate(data, str(path))
+        return validate(data, str(path))
+    except ParameterError as err:
+        raise ParameterError(f"parameter file {path}: {err}") from None
 
 
 # --------------------------------------------------------------------------- #

@@ -40,12 +40,13 @@ number of solves does not shift the tick draws.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
+
+from hopopt.fileio import read_toml
 
 __all__ = [
     "TIMING_MODES",
@@ -205,12 +206,7 @@ def _latency(key: str, table) -> LatencyDistribution:
 def timing_table(path: str | Path | None = None) -> dict[str, ComputeTiming]:
     """Every controller's `ComputeTiming` from a timing file (default: the packaged one), by controller name."""
     path = default_timing_path() if path is None else Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"timing file {path} does not exist")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise TimingError(f"file {path}: not valid TOML ({err})") from None
+    data = read_toml(path, "timing file", TimingError)
     mode = data.get("mode", "modeled")
     if mode not in TIMING_MODES:
         raise TimingError(f"mode: must be one of {', '.join(TIMING_MODES)} (got {mode!r})")

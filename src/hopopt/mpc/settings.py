@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+from hopopt.fileio import read_toml
 
 __all__ = [
     "SettingsError",
@@ -335,10 +336,5 @@ def with_overrides(settings: MPCSettings, overrides: dict[str, Any]) -> MPCSetti
 def load_settings(path: str | Path | None = None) -> MPCSettings:
     """Load and validate an MPC settings file (the packaged `configs/mpc.toml` when `path` is None)."""
     path = default_settings_path() if path is None else Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"MPC settings file not found: {path}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise SettingsError(f"file {path}: not valid TOML ({err})") from None
+    data = read_toml(path, "MPC settings file", SettingsError)
     return settings_from_dict(data, str(path))

@@ -79,12 +79,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from hopopt.fileio import read_toml
 from hopopt.sweep.point import RunPoint
 
 __all__ = ["SpecError", "Axis", "PushTemplate", "SweepSpec", "load_spec", "spec_from_dict", "NOISE_FIELDS", "PARAM_SECTIONS"]
@@ -238,10 +238,7 @@ def load_spec(path: str | Path, seeds=None, duration: float | None = None, contr
     `controllers` (a list or "a,b") override the file's values. Packaged specs are found by
     name (`push_map`, `model_error`, `friction_lag`)."""
     path = _spec_path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise SpecError(f"file {path}: not valid TOML ({err})") from None
+    data = read_toml(path, "sweep spec", SpecError)
     if seeds is not None:
         data["seeds"] = seeds
     if duration is not None:
@@ -260,6 +257,8 @@ def _spec_path(path: str | Path) -> Path:
     packaged = Path(str(resources.files("hopopt") / "configs" / "sweeps" / f"{path}.toml"))
     if p.suffix == "" and packaged.is_file():
         return packaged
+    if p.exists():  # a folder or unreadable: `read_toml` says which
+        return p
     raise FileNotFoundError(f"sweep spec {str(path)!r} is neither a file nor a packaged spec ({', '.join(packaged_specs())})")
 
 
