@@ -16,6 +16,9 @@
   propeller_drag=True)`.
 * `propellers_enabled=False` (the CLI's `--no-propellers`) forces every thrust
   command to zero.
+* A stuck rotor (`hopopt.sim.faults.RotorStuck`, a scenario's `[[fault]]`) is
+  not a limit of these actuators: the loop zeroes that rotor's thrust command
+  at the plant input, exactly from the fault's start, after `apply`.
 """
 
 from __future__ import annotations

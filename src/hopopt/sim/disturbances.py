@@ -170,6 +170,24 @@ class DisturbanceModel:
                     tau_extra = tau_extra + np.cross(R @ push.point, push.force)
         return PushInputs(np.asarray(F_point, float), np.asarray(r_point, float), F_extra, tau_extra)
 
+    def acted_pushes(self, t_end: float) -> list[dict]:
+        """The pushes that acted before t_end (s, the simulated end), for the run metadata (`meta["pushes"]`).
+
+        Each: {"t_start_s", "t_end_s" (the push's end, or t_end if the run
+        stopped during it), "detail" (human-readable: point, force in W,
+        duration, impulse)}, in order of start. The times are the ones the
+        run used (a push triggered by a phase has its resolved start time).
+        """
+        out = []
+        for push in self.pushes:
+            if push.start >= t_end:
+                continue
+            force = ", ".join(f"{f:g}" for f in push.force)
+            detail = (f"{push.label}: [{force}] N (W) for {push.duration * 1e3:g} ms, "
+                      f"impulse {float(np.linalg.norm(push.impulse)):.3g} N s")  # fmt: skip
+            out.append({"t_start_s": float(push.start), "t_end_s": float(min(push.end, t_end)), "detail": detail})
+        return out
+
     def wind_force(self, v: np.ndarray) -> np.ndarray:
         """Quadratic drag force (3,) N in W at the CoM for CoM velocity v (m/s)."""
         wind = self.disturbances.wind

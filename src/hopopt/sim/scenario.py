@@ -1,4 +1,4 @@
-"""Scenarios: one TOML file per experiment (terrain, command schedule, disturbances, duration, start).
+"""Scenarios: one TOML file per experiment (terrain, command schedule, disturbances, faults, duration, start).
 
 `load_scenario(name_or_path)` resolves a packaged name (`indoor`, `outdoor`,
 `push`, `slope`: `hopopt/configs/scenarios/NAME.toml`) or a path, validates
@@ -48,6 +48,16 @@ frozen `Scenario`. File layout (units are in the key names):
     gust_time_constant_s = 1.0
     drag_area_m2 = 0.05
 
+    [[fault]]                     # hopopt.sim.faults: each acts on [start_s, end_s), unknown to the controller
+    kind = "rotor_stuck"          # rotor_stuck | encoder_freeze | encoder_dropout | imu_spike | latency_spike
+    start_s = 2.0
+    end_s = 2.5                   # optional (default: to the end of the run)
+    rotor = 1                     # rotor_stuck: 1-3 (thrust command 0 at the plant input)
+    # joints = [1, 2, 3]          # encoder_freeze / encoder_dropout: hip joints 1-3 (default all three)
+    # omega_radps = [2.0, 0.0, 0.0]        # imu_spike: added gyro rate, body frame
+    # attitude_error_deg = [5.0, 0.0, 0.0] # imu_spike: attitude error, rotation vector in the body frame
+    # delay_s = 0.003             # latency_spike: the link delay in the window
+
 Compliant stiffness is in N/m^exponent ("stiffness_Npm") and damping in
 N s/m^(exponent+1) ("damping_Nspm"), the units of `hunt_crossley_sx`.
 """
@@ -55,16 +65,17 @@ N s/m^(exponent+1) ("damping_Nspm"), the units of `hunt_crossley_sx`.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
+from hopopt.fileio import read_toml
 from hopopt.interface import Command
 from hopopt.sim.contact import ContactLaw, HeightNoise, Patch, Terrain
 from hopopt.sim.disturbances import Disturbances, Push, Wind
+from hopopt.sim.faults import FAULT_KINDS, N_JOINTS, N_ROTORS, EncoderDropout, EncoderFreeze, ImuSpike, LatencySpike, RotorStuck
 from hopopt.sim.sensing import PRESETS
 
 __all__ = [
@@ -172,6 +183,7 @@ class Scenario:
     pushes: tuple[PushSpec, ...]
     wind: Wind | None
     source_path: str
+    faults: tuple = ()  # hopopt.sim.faults objects (RotorStuck, EncoderFreeze, ...), in file order
 
     def disturbances(self, params) -> Disturbances:
         """The disturbances with body points resolved for a parameter set."""
@@ -223,7 +235,7 @@ def _numbers(name: str, x) -> tuple[float, ...]:
     return tuple(_number(f"{name}[{i}]", v) for i, v in enumerate(x))
 
 
-_TOP = {"name", "description", "duration_s", "seed", "sensing", "initial", "command", "terrain", "push", "wind"}
+_TOP = {"name", "description", "duration_s", "seed", "sensing", "initial", "command", "terrain", "push", "wind", "fault"}
 _INITIAL = {"apex_height_m", "position_xy_m", "velocity_mps", "rpy_deg", "omega_radps"}
 _COMMAND = {"t_s", "v_x_mps", "v_y_mps", "h_des_m"}
 _PATCH = {
@@ -232,6 +244,63 @@ _PATCH = {
 }  # fmt: skip
 _PUSH = {"start_s", "duration_s", "force_N", "point", "point_m"}
 _WIND = {"mean_mps", "gust_std_mps", "gust_time_constant_s", "drag_area_m2"}
+_FAULT_COMMON = {"kind", "start_s", "end_s"}
+_FAULT_KEYS = {
+    "rotor_stuck": ({"rotor"}, {"rotor"}),  # (allowed, required) besides kind, start_s, end_s
+    "encoder_freeze": ({"joints"}, set()),
+    "encoder_dropout": ({"joints"}, set()),
+    "imu_spike": ({"omega_radps", "attitude_error_deg"}, set()),
+    "latency_spike": ({"delay_s"}, {"delay_s"}),
+}
+
+
+def _integer(name: str, x, low: int, high: int) -> int:
+    if isinstance(x, bool) or not isinstance(x, int) or not low <= x <= high:
+        _fail(name, f"must be an integer from {low} to {high} (got {x!r})")
+    return x
+
+
+def _parse_fault(name: str, table, duration: float):
+    """One [[fault]] table -> a `hopopt.sim.faults` object (every rule checked here, naming the field)."""
+    if not isinstance(table, dict):
+        _fail(name, "must be a table")
+    kind = table.get("kind")
+    if kind is None:
+        _fail(f"{name}.kind", f"missing; one of {list(FAULT_KINDS)}")
+    if kind not in FAULT_KINDS:
+        _fail(f"{name}.kind", f"must be one of {list(FAULT_KINDS)} (got {kind!r})")
+    allowed, required = _FAULT_KEYS[kind]
+    _keys(name, table, _FAULT_COMMON | allowed, {"start_s"} | required)
+    start = _number(f"{name}.start_s", table["start_s"], "nonnegative")
+    if start >= duration:
+        _fail(f"{name}.start_s", f"must be before the end of the run ({duration} s)")
+    end = None
+    if "end_s" in table:
+        end = _number(f"{name}.end_s", table["end_s"])
+        if not end > start:
+            _fail(f"{name}.end_s", f"must be after start_s = {start} s (got {end!r})")
+    if kind == "rotor_stuck":
+        return RotorStuck(rotor=_integer(f"{name}.rotor", table["rotor"], 1, N_ROTORS), start=start, end=end)
+    if kind in ("encoder_freeze", "encoder_dropout"):
+        joints = table.get("joints", [1, 2, 3])
+        if not isinstance(joints, list) or not joints:
+            _fail(f"{name}.joints", f"must be a non-empty list of hip joints 1-{N_JOINTS} (got {joints!r})")
+        joints = tuple(_integer(f"{name}.joints[{i}]", j, 1, N_JOINTS) for i, j in enumerate(joints))
+        if len(set(joints)) != len(joints):
+            _fail(f"{name}.joints", f"lists a joint twice (got {list(joints)})")
+        cls = EncoderFreeze if kind == "encoder_freeze" else EncoderDropout
+        return cls(start=start, end=end, joints=joints)
+    if kind == "imu_spike":
+        if "omega_radps" not in table and "attitude_error_deg" not in table:
+            _fail(name, "an imu_spike needs omega_radps and/or attitude_error_deg")
+        omega = _vector(f"{name}.omega_radps", table.get("omega_radps", [0.0, 0.0, 0.0]), 3)
+        attitude_deg = _vector(f"{name}.attitude_error_deg", table.get("attitude_error_deg", [0.0, 0.0, 0.0]), 3)
+        if not (any(omega) or any(attitude_deg)):
+            _fail(name, "an imu_spike needs a non-zero omega_radps or attitude_error_deg")
+        if math.sqrt(sum(a * a for a in attitude_deg)) >= 180.0:
+            _fail(f"{name}.attitude_error_deg", f"the rotation vector must be shorter than 180 deg (got {list(attitude_deg)})")
+        return ImuSpike(start=start, end=end, omega=omega, attitude=tuple(math.radians(a) for a in attitude_deg))
+    return LatencySpike(start=start, end=end, delay=_number(f"{name}.delay_s", table["delay_s"], "positive"))
 
 
 def _parse_patch(name: str, table) -> Patch:
@@ -370,9 +439,13 @@ def _parse(data: dict, default_name: str, source: str) -> Scenario:
             gust_time_constant=_number("wind.gust_time_constant_s", w.get("gust_time_constant_s", 1.0), "positive"),
             drag_area=_number("wind.drag_area_m2", w.get("drag_area_m2", 0.05), "nonnegative"),
         )
+    fault_list = data.get("fault", [])
+    if not isinstance(fault_list, list):
+        _fail("fault", "must be an array of tables ([[fault]])")
+    faults = tuple(_parse_fault(f"fault[{i}]", table, duration) for i, table in enumerate(fault_list))
     return Scenario(
         name=name, description=description, duration=duration, seed=seed, sensing=sensing, initial=initial,
-        command=command, terrain=terrain, pushes=tuple(pushes), wind=wind, source_path=source,
+        command=command, terrain=terrain, pushes=tuple(pushes), wind=wind, source_path=source, faults=faults,
     )  # fmt: skip
 
 
@@ -383,7 +456,10 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     if not isinstance(name_or_path, (str, Path)):
         raise TypeError(f"scenario must be a name or a path (got {type(name_or_path).__name__})")
     data, path = scenario_data(name_or_path)
-    return _parse(data, path.stem, str(path))
+    try:
+        return _parse(data, path.stem, str(path))
+    except ScenarioError as err:  # name the file: `hopopt run FILE.toml` prints this line
+        raise ScenarioError(f"scenario file {path}: {err}") from None
 
 
 # --------------------------------------------------------------------------- #
@@ -400,14 +476,11 @@ def scenario_data(name_or_path: str | Path) -> tuple[dict, Path]:
         path = scenario_path(text)
     else:
         path = Path(text)
-        if not path.is_file():
+        if not path.exists():
             raise FileNotFoundError(
                 f"scenario {text!r} is neither a packaged scenario ({', '.join(SCENARIO_NAMES)}) nor a file"
             )
-    try:
-        return tomllib.loads(path.read_text()), path
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"file {path}: not valid TOML ({err})") from None
+    return read_toml(path, "scenario file", ScenarioError), path
 
 
 def scenario_from_data(data: dict, default_name: str = "scenario", source: str = "<dict>") -> Scenario:

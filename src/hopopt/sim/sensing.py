@@ -7,7 +7,7 @@ Presets (`PRESETS`, `preset(name)`):
   latency. Every random draw comes from the run's seed (one stream each for
   sensors and latency).
 
-The realistic estimator (paper Sec. III-A and DESIGN.md):
+The realistic estimator (paper Sec. III-A; the sensing parameters the paper leaves open are assumed in `configs/pro_omega2.toml`):
 
 * encoders: q_meas = q + n_q rounded to the encoder resolution; qd_meas =
   qd + n_qd (the motor driver's velocity estimate);
@@ -26,6 +26,15 @@ The realistic estimator (paper Sec. III-A and DESIGN.md):
 * flight: ballistic prediction from the last stance estimate (v = v_lo + g
   (t - t_lo), p = p_lo + v_lo (t - t_lo) + g (t - t_lo)^2 / 2), gravity only;
 * p_xy is dead-reckoned from the velocity estimate (it drifts, as on the robot).
+
+Sensor faults (`hopopt.sim.faults`, the scenario's `[[fault]]` entries, passed
+as `Estimator(..., faults=model)`): an encoder freeze feeds the held readings
+through the same kinematics; an encoder dropout gives NaN readings (the
+controller sees them) and skips the kinematics that tick (the contact flag
+holds, stance coasts at the last stance velocity, flight stays ballistic);
+an IMU spike adds to the gyro and turns the attitude estimate in B. With
+the ideal preset the estimate is the true state with the same faulty readings.
+The random draws are the fault-free run's in every case.
 
 Latency (`LatencyModel`): a log-normal delay with mean 0.2 ms and 99th
 percentile 0.45 ms, i.e. the paper's measured LCM round trip (about 0.2 ms on
@@ -160,10 +169,14 @@ _MEASUREMENT_FUNCTIONS: dict[str, ca.Function] = {}
 class Estimator:
     """The state estimate the controller sees, for one run (owns its random stream and memory)."""
 
-    def __init__(self, params: Params, sensing: SensingPreset, rng: np.random.Generator):
+    def __init__(self, params: Params, sensing: SensingPreset, rng: np.random.Generator, faults=None):
+        """faults: a `hopopt.sim.faults.FaultModel` whose encoder and IMU faults corrupt the readings (None: none)."""
         self.params = params
         self.sensing = sensing
         self.rng = rng
+        self._faults = faults if faults is not None and faults.sensors else None
+        self._last_q_meas: np.ndarray | None = None  # the last encoder readings (rad, rad/s): what a freeze holds
+        self._last_qd_meas: np.ndarray | None = None
         self.l0 = params.robot.l0
         self.delta_td = params.hfa.delta_td
         self.g = np.array(params.robot.gravity_vector)
@@ -204,23 +217,39 @@ class Estimator:
     def measure(self, t: float, p, v, R, omega, q, qd) -> StateEstimate:
         """Estimate at time t from the true state (the sensors sample it; only they see it)."""
         s = self.sensing
+        if self._faults is not None:
+            return self._measure_faulty(t, p, v, R, omega, q, qd)
         if not s.kinematic_estimator:
             return StateEstimate(p=p.copy(), v=v.copy(), R=R.copy(), omega=omega.copy(), q=q.copy(), qd=qd.copy())
         np.concatenate((q, qd, R.ravel(), omega), out=self._arg_state)
         self.rng.standard_normal(out=self._arg_noise)  # one draw per tick: encoders, joint rates, attitude, gyro
         res = self._measurement().copy()
-        q_meas, qd_meas, R_meas, omega_meas = res[0:3], res[3:6], res[6:15].reshape(3, 3), res[15:18]
-        leg_length = float(res[18])
-        if self.stance and leg_length >= self.l0:
-            self.stance = False
-        elif not self.stance and leg_length <= self.l0 - self.delta_td:
-            self.stance = True
+        return self._estimate(t, res, res[0:3], res[3:6], True)
+
+    def _estimate(self, t: float, res: np.ndarray, q_meas, qd_meas, kinematics: bool) -> StateEstimate:
+        """The kinematic estimator's update from one measurement `res` (see `_measurement_function`).
+
+        kinematics=False (an encoder dropout): no leg kinematics this tick;
+        the contact flag holds, stance coasts at the last stance velocity.
+        """
+        R_meas, omega_meas = res[6:15].reshape(3, 3), res[15:18]
+        if kinematics:
+            leg_length = float(res[18])
+            if self.stance and leg_length >= self.l0:
+                self.stance = False
+            elif not self.stance and leg_length <= self.l0 - self.delta_td:
+                self.stance = True
         dt = t - self._t_last
         self._t_last = t
         if self.stance:
-            v_est = res[19:22]
-            p_est = self._p + dt * v_est
-            p_est[2] = res[22]
+            if kinematics:
+                v_est = res[19:22]
+                p_est = self._p + dt * v_est
+                p_est[2] = res[22]
+            else:
+                v_est = np.array(self._anchor_v)
+                p_est = self._p + dt * v_est
+                p_est[2] = self._p[2]
             self._anchor_t, self._anchor_p, self._anchor_v = t, p_est.tolist(), v_est.tolist()
         else:
             # v_lo + g tau and p_lo + v_lo tau + (g / 2) tau tau, component by component (the
@@ -230,3 +259,57 @@ class Estimator:
             p_est = np.array([p + v * tau + hg * tau * tau for p, v, hg in zip(self._anchor_p, self._anchor_v, self._half_g)])
         self._p = p_est
         return StateEstimate(p=p_est, v=v_est, R=R_meas, omega=omega_meas, q=q_meas, qd=qd_meas)
+
+    def _measure_faulty(self, t: float, p, v, R, omega, q, qd) -> StateEstimate:
+        """`measure` with the run's encoder and IMU faults (`hopopt.sim.faults`) applied at the sensors.
+
+        The random draws are the fault-free run's. A frozen joint's reading
+        is the last one (fed through the estimator's kinematics); a dropped
+        joint's q and qd are NaN and the leg kinematics are skipped; an IMU
+        spike adds to the gyro and turns the attitude estimate in B.
+        """
+        frozen, dropped = self._faults.encoders_at(t)
+        imu = self._faults.imu_at(t)
+        last_q, last_qd = self._last_q_meas, self._last_qd_meas
+        hold = frozen if last_q is not None else ()  # a freeze from the first sample holds that sample
+        if not self.sensing.kinematic_estimator:
+            q_meas, qd_meas = q.copy(), qd.copy()
+            for j in hold:
+                q_meas[j], qd_meas[j] = last_q[j], last_qd[j]
+            R_meas, omega_meas = R.copy(), omega.copy()
+            if imu is not None:
+                omega_meas = omega + imu[0]
+                R_meas = R @ self._faults.attitude_rotation(imu[1])
+            self._remember(q_meas, qd_meas, dropped)
+            for j in dropped:
+                q_meas[j] = qd_meas[j] = math.nan
+            return StateEstimate(p=p.copy(), v=v.copy(), R=R_meas, omega=omega_meas, q=q_meas, qd=qd_meas)
+        np.concatenate((q, qd, R.ravel(), omega), out=self._arg_state)
+        self.rng.standard_normal(out=self._arg_noise)
+        arg = self._measurement.arg
+        for j in hold:  # the held reading, without new encoder noise (re-quantizing it changes nothing)
+            arg[j], arg[3 + j] = last_q[j], last_qd[j]
+            self._arg_noise[j] = self._arg_noise[3 + j] = 0.0
+        if imu is not None:
+            arg[30:33] = self._attitude_bias + imu[1]
+            arg[33:36] = self._gyro_bias + imu[0]
+        res = self._measurement().copy()
+        if imu is not None:
+            arg[30:33] = self._attitude_bias
+            arg[33:36] = self._gyro_bias
+        q_meas, qd_meas = res[0:3].copy(), res[3:6].copy()
+        for j in hold:
+            q_meas[j], qd_meas[j] = last_q[j], last_qd[j]
+        self._remember(q_meas, qd_meas, dropped)
+        for j in dropped:
+            q_meas[j] = qd_meas[j] = math.nan
+        return self._estimate(t, res, q_meas, qd_meas, not dropped)
+
+    def _remember(self, q_meas: np.ndarray, qd_meas: np.ndarray, dropped) -> None:
+        """Keep the readings a freeze would hold (a dropped joint keeps its last received one)."""
+        if self._last_q_meas is None:
+            self._last_q_meas, self._last_qd_meas = q_meas.copy(), qd_meas.copy()
+            return
+        for j in range(3):
+            if j not in dropped:
+                self._last_q_meas[j], self._last_qd_meas[j] = q_meas[j], qd_meas[j]
