@@ -9,7 +9,7 @@ SPEC is a file or a packaged spec name (`push_map`, `model_error`,
 expanded and every run resolved before anything runs: a bad key exits 1
 naming it. `--json PATH` writes ``{"total", "computed", "reused", "failed",
 "dataset", "interrupted"}``. Ctrl-C stops the sweep keeping every finished
-run (exit 130); `--resume` then runs only the missing ones.
+run (exit 130; SIGTERM the same, exit 143); `--resume` then runs only the missing ones.
 """
 
 from __future__ import annotations
@@ -43,8 +43,11 @@ def _run(args) -> int:
              "this process" if args.workers == 0 else f"a LocalCluster of {args.workers or default_workers()} worker processes")
     print(f"sweep {spec.name}: {len(points)} runs ({len(points) // max(1, len(spec.controllers) * len(spec.seeds))} points x "
           f"{len(spec.controllers)} controllers x {len(spec.seeds)} seeds) on {where}", file=sys.stderr, flush=True)
-    outcome = run_sweep(points, args.out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                        progress=not args.no_progress, retries=args.retries, manifest=spec.to_json())
+    from hopopt.interrupts import exit_status, stop_on_signals
+
+    with stop_on_signals() as signals:  # SIGTERM stops it like SIGINT: finished rows are kept
+        outcome = run_sweep(points, args.out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                            progress=not args.no_progress, retries=args.retries, manifest=spec.to_json())
     payload = outcome.to_json()
     if args.json:
         write_json_atomically(Path(args.json), payload)
@@ -54,8 +57,9 @@ def _run(args) -> int:
     if outcome.failed:
         print(f"warning: {outcome.failed} runs raised (status 'error' rows; `hopopt sweep report {args.out}` lists them)", file=sys.stderr)
     if outcome.interrupted:
-        print(f"interrupted: resume with `hopopt sweep {args.spec} --out {args.out} --resume`", file=sys.stderr)
-        return 130
+        print(f"interrupted by {signals['received'] or 'SIGINT'}: resume with "
+              f"`hopopt sweep {args.spec} --out {args.out} --resume`", file=sys.stderr)
+        return exit_status(signals["received"] or "SIGINT")
     return 0
 
 
@@ -85,7 +89,7 @@ def _dispatch(args) -> int:
 def add_parser(sub) -> None:
     """Add `sweep` (run a spec, or `sweep report DIR`) to the top-level sub-parser set."""
     p = sub.add_parser(
-        "sweep", help="Monte Carlo sweeps on Dask with resumable Parquet results; `sweep report DIR` for the figures",
+        "sweep", help="Monte Carlo sweeps on Dask, resumable; `sweep report DIR`",
         usage="hopopt sweep SPEC --out DIR [options]\n       hopopt sweep report DIR [--metric NAME] [--axis PATH]",
         description=__doc__.splitlines()[0],
     )  # fmt: skip

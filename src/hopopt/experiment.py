@@ -207,9 +207,12 @@ class RunRequest:
     duration: float | None = None  # None: the scenario's duration
     propellers_enabled: bool = True
     timing: str | None = None
+    log_every: int = 1  # keep every N-th tick in the log (`simulate`)
 
     def __post_init__(self):
         ControllerSpec(self.controller, propellers_enabled=self.propellers_enabled)  # raises naming the controller
+        if isinstance(self.log_every, bool) or not isinstance(self.log_every, int) or self.log_every < 1:
+            raise ValueError(f"log_every must be a positive integer number of ticks (got {self.log_every!r})")
         from hopopt.timing import TIMING_MODES
 
         if self.timing is not None and self.timing not in TIMING_MODES:
@@ -242,7 +245,12 @@ def simulate_request(request: RunRequest, params: Params, progress: bool = True)
         progress=progress,
         propellers_enabled=request.propellers_enabled,
         timing=request.timing,
+        log_every=request.log_every,
     )
+    return _named(result, request)
+
+
+def _named(result, request: RunRequest):
     # The simulator records the class; runs are named by the CLI's controller name.
     for meta in (result.meta, result.log.meta):
         meta["controller_class"] = meta.get("controller")
@@ -251,12 +259,25 @@ def simulate_request(request: RunRequest, params: Params, progress: bool = True)
 
 
 def run(request: RunRequest, params: Params, out_dir: str | Path, progress: bool = True, figures: bool = True):
-    """Run one request and write `log.npz`, `summary.json`, `params.json` and the figures into out_dir."""
-    from hopopt.analysis.run_figures import save_run
+    """Run one request and write `log.npz`, `summary.json`, `params.json` and the figures into out_dir.
 
-    result = simulate_request(request, params, progress=progress)
+    Interrupted (SIGINT, or SIGTERM under `hopopt.interrupts.stop_on_signals`),
+    the ticks so far are written the same way and returned, with
+    `summary["interrupted"]` true, `interrupt_signal` and `duration_s` the
+    time reached: nothing computed is lost.
+    """
+    import time
+
+    from hopopt.analysis.run_figures import save_run
+    from hopopt.sim import RunInterrupted
+
+    started = time.perf_counter()  # summary.json's wall_run_time_s: controller build, simulation, log, figures
+    try:
+        result = simulate_request(request, params, progress=progress)
+    except RunInterrupted as stop:
+        result = _named(stop.result, request)
     out = Path(out_dir)
-    outputs = save_run(result, params, out, figures=figures)
+    outputs = save_run(result, params, out, figures=figures, run_started=started)
     write_json_atomically(out / "params.json", params_record(params))
     return outputs
 
@@ -305,17 +326,25 @@ def compare(
     timing: str | None = None,
     workers: int = 0,
     scheduler: str | None = None,
+    keep_logs: bool = False,
 ) -> list[dict]:
     """Run every controller on identical scenario, plant, sensing, seeds and timing mode; write compare.json/.md and figures.
+
+    keep_logs: also keep every run's log as out_dir/logs/CONTROLLER_seedN/log.npz (`compare_runs`).
 
     The runs go through the sweep engine (`hopopt.sweep`): the seeds are a
     one-axis sweep per controller. workers=0 runs them in this process; N > 0
     on a local Dask cluster of N processes; scheduler: an existing Dask
     cluster's address. A run that raises ends the comparison with a
     ValueError naming the controller, the seed and the exception.
+    Interrupted (SIGINT; SIGTERM under `hopopt.interrupts.stop_on_signals`),
+    every finished run's log and summary are written to
+    out_dir/logs/CONTROLLER_seedN/, the comparison over the seeds that every
+    controller finished to compare.json/.md, `interrupted.json` says how
+    many ran, and `ComparisonInterrupted` is raised.
     """
     from hopopt.analysis.compare import compare_runs
-    from hopopt.sweep.engine import run_points
+    from hopopt.sweep.engine import RunsInterrupted, run_points
     from hopopt.sweep.spec import spec_from_dict
 
     if not controllers:
@@ -330,13 +359,48 @@ def compare(
     if timing is not None:
         data["fixed"] = {"controller.timing.mode": timing}
     points = spec_from_dict(data, default_name="compare", params=params).points(keep_logs=True)
-    rows = run_points(points, workers=workers, scheduler=scheduler, progress=progress)
+    try:
+        rows = run_points(points, workers=workers, scheduler=scheduler, progress=progress)
+    except RunsInterrupted as stop:
+        _save_interrupted_comparison(stop, controllers, params, Path(out_dir))
+        raise ComparisonInterrupted(len(stop.rows), stop.total, Path(out_dir)) from None
     results: dict[str, list] = {name: [] for name in controllers}
     for row in rows:
         if row["status"] == "error":
             raise ValueError(f"{row['controller']}, seed {row['seed']}: the run failed: {row.get('error')}")
         results[row["controller"]].append(row["log"])
     out = Path(out_dir)
-    table = compare_runs(results, out)
+    table = compare_runs(results, out, keep_logs=keep_logs)
     write_json_atomically(out / "params.json", params_record(params))
     return table
+
+
+class ComparisonInterrupted(KeyboardInterrupt):
+    """`compare` was interrupted after `finished` of `total` runs; what finished is in `out` (see `compare`)."""
+
+    def __init__(self, finished: int, total: int, out: Path):
+        super().__init__(f"comparison interrupted after {finished} of {total} runs")
+        self.finished, self.total, self.out = finished, total, out
+
+
+def _save_interrupted_comparison(stop, controllers: list[str], params: Params, out: Path) -> None:
+    """Every finished run's log under out/logs/, and the comparison over the seeds every controller finished."""
+    from hopopt.analysis.compare import compare_runs
+    from hopopt.analysis.metrics import summarize
+
+    finished = [row for row in stop.rows if row.get("status") != "error" and row.get("log") is not None]
+    for row in finished:
+        folder = out / "logs" / f"{row['controller'].replace(':', '_').replace('/', '_')}_seed{row['seed']}"
+        row["log"].save(folder / "log.npz")
+        write_json_atomically(folder / "summary.json", summarize(row["log"], params))
+    seeds_done = [{row["seed"] for row in finished if row["controller"] == name} for name in controllers]
+    complete = sorted(set.intersection(*seeds_done)) if seeds_done else []
+    if complete:
+        results = {name: [row["log"] for row in finished if row["controller"] == name and row["seed"] in complete]
+                   for name in controllers}
+        compare_runs(results, out)
+    write_json_atomically(out / "interrupted.json", {
+        "interrupted": True, "runs_finished": len(finished), "runs_total": stop.total,
+        "seeds_compared": complete, "logs": sorted(str(p.relative_to(out)) for p in (out / "logs").glob("*/log.npz")),
+    })  # fmt: skip
+    write_json_atomically(out / "params.json", params_record(params))

@@ -19,7 +19,7 @@ from hopopt.mpc.settings import MPCSettings
 from hopopt.params import Params
 from hopopt.timing import ComputeClock, ComputeTiming, load_timing
 
-__all__ = ["MPCControllerBase", "DIAGNOSTIC_KEYS"]
+__all__ = ["MPCControllerBase", "DIAGNOSTIC_KEYS", "DIAGNOSTIC_UNITS"]
 
 # Keys of `Actuation.diagnostics`, identical on every tick.
 DIAGNOSTIC_KEYS = (
@@ -31,6 +31,17 @@ DIAGNOSTIC_KEYS = (
     "f_c_cmd", "tau_des", "thrust_cmd", "torque_saturated", "horizon_s", "n_stance_steps",
     "time_to_phase_end_s", "predicted_apex_height", "ground_height", "plan_age_s",
 )  # fmt: skip
+
+# Units of the diagnostics as logged (`hopopt.sim.units`).
+DIAGNOSTIC_UNITS = {
+    "phase": "code", "solved_this_tick": "flag", "solve_latency_s": "s", "plan_arrived": "flag", "solve_pending": "flag",
+    "wall_solve_time_us": "us", "wall_build_time_us": "us", "wall_solver_time_us": "us", "solver_iterations": "count",
+    "solver_status": "code", "objective": "1", "fallback": "flag", "fallbacks_total": "count", "solver_failed": "flag",
+    "late_solution": "flag", "late_solutions_total": "count", "failed_solves_total": "count", "solves_total": "count",
+    "wall_compute_time_us": "us", "f_c_cmd": "N", "tau_des": "N m", "thrust_cmd": "N", "torque_saturated": "flag",
+    "horizon_s": "s", "n_stance_steps": "count", "time_to_phase_end_s": "s", "predicted_apex_height": "m",
+    "ground_height": "m", "plan_age_s": "s",
+}  # fmt: skip
 
 
 class MPCControllerBase:
@@ -104,6 +115,7 @@ class MPCControllerBase:
 
     name = "mpc"
     timing_name = "mpc"
+    diagnostic_units = DIAGNOSTIC_UNITS
 
     def __init__(self, params: Params, settings: MPCSettings | None = None, timing: ComputeTiming | None = None):
         if not isinstance(params, Params):

@@ -1,4 +1,4 @@
-"""The hybrid event-driven simulator (DESIGN.md, "Simulator").
+"""The hybrid event-driven simulator.
 
 `simulate(params, scenario, controller, plant="srb" | "multibody", ...)` runs a
 scenario (`load_scenario`) with any `hopopt.interface.Controller` in the loop
@@ -8,13 +8,14 @@ The simulator imports no controller.
 
 from hopopt.sim.contact import ContactLaw, ContactMode, Patch, Terrain
 from hopopt.sim.integrator import HybridIntegrator, IntegratorSettings
-from hopopt.sim.loop import ControllerOff, SimResult, simulate
+from hopopt.sim.loop import ControllerOff, RunInterrupted, SimResult, simulate
 from hopopt.sim.log import EventRecord, RunLog
 from hopopt.sim.scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = [
     "simulate",
     "SimResult",
+    "RunInterrupted",
     "RunLog",
     "EventRecord",
     "load_scenario",

@@ -8,7 +8,8 @@ else `$XDG_CACHE_HOME/hopopt/sim`, else `~/.cache/hopopt/sim`), keyed by a hash
 of the source, and loads it with
 `casadi.external`. It falls back to the SX Function itself (same results,
 slower) when no C compiler is found, when compilation fails, or when
-`HOPOPT_NO_JIT=1`. Either way the result is a `casadi.Function` with the
+`HOPOPT_NO_JIT=1`. A compilation prints one line to stderr (what, and where
+it is cached); a cached library is loaded silently. Either way the result is a `casadi.Function` with the
 same inputs and outputs; `BufferedCall` evaluates it in place on numpy arrays.
 """
 
@@ -18,6 +19,7 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -72,6 +74,8 @@ def compiled(function: ca.Function) -> ca.Function:
         folder = cache_dir()
         library = folder / f"{name}_{key}.so"
         if not library.is_file():
+            # First use of this function (or a new casadi/source): say so, it takes seconds.
+            print(f"compiling {name} (first use, cached in {folder}) ...", file=sys.stderr, flush=True)
             try:
                 folder.mkdir(parents=True, exist_ok=True)
                 partial = folder / f".{name}_{key}.{os.getpid()}.so"

@@ -13,11 +13,9 @@ mode, controller phase, event count; events are logged with their times.
 from __future__ import annotations
 
 import math
-import operator
-import sys
+import os
 import time
 from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 
@@ -28,15 +26,19 @@ from hopopt.params import Params
 from hopopt.sim.actuators import Actuators
 from hopopt.sim.contact import ContactMode
 from hopopt.sim.disturbances import DisturbanceModel
-from hopopt.sim.log import EventRecord, LogBuilder, RunLog
+from hopopt.sim.faults import FAULT_BITS, FaultModel
+from hopopt.sim.log import DiagnosticCodes, DiagnosticsLogger, EventRecord, LogBuilder, RunLog
 from hopopt.sim.plant import InitialCondition, PlantError, make_plant
 from hopopt.sim.integrator import HybridIntegrator, IntegratorSettings
 from hopopt.sim.scenario import Scenario, load_scenario
+from hopopt.sim.progress import RunProgress
 from hopopt.sim.sensing import Estimator, LatencyModel, preset
+from hopopt.sim.statistics import TickStatistics
+from hopopt.sim.units import signal_units
 from hopopt.timing import ComputeClock, run_timing
 
 
-__all__ = ["SimResult", "simulate", "ControllerOff", "FALL_ANGLE"]
+__all__ = ["SimResult", "simulate", "ControllerOff", "RunInterrupted", "FALL_ANGLE", "check_log_memory"]
 
 FALL_ANGLE = math.radians(60.0)  # |roll| or |pitch| above this is a fall
 
@@ -83,17 +85,120 @@ def _initial_condition(params: Params, scenario: Scenario, terrain, leg) -> Init
     )  # fmt: skip
 
 
-class _Codes:
-    """Maps the string values of a diagnostic to stable integer codes."""
+class RunInterrupted(KeyboardInterrupt):
+    """A run stopped by SIGINT (or another signal the caller turned into a KeyboardInterrupt): the ticks so far.
 
-    def __init__(self):
-        self.codes: dict[str, dict[str, int]] = {}
+    `result` is the `SimResult` up to the last whole tick, with
+    `meta["interrupted"] = True`, `meta["interrupt_signal"]` and
+    `meta["simulated_s"]` (the time reached). Raised by `simulate`; a
+    subclass of KeyboardInterrupt, so code that does not know it still stops.
+    """
 
-    def code(self, key: str, value: str) -> int:
-        table = self.codes.setdefault(key, {})
-        if value not in table:
-            table[value] = len(table)
-        return table[value]
+    def __init__(self, result: "SimResult", signal_name: str = "SIGINT"):
+        super().__init__(f"run interrupted by {signal_name} at {result.meta.get('simulated_s', 0.0):.3f} s simulated")
+        self.result = result
+        self.signal_name = signal_name
+
+
+LOG_BLOCK_TICKS = 2048  # ticks held at full rate before they are decimated into the log
+DIAGNOSTIC_ROW_BYTES = 1024  # allowance per logged row for a controller's diagnostics (the HFA's take about 500 B)
+LOG_MEMORY_FACTOR = 3.0  # peak memory over the log's own size (growth by doubling, the signals built at the end, saving)
+
+
+def _available_memory_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo (Linux), else the physical memory; None when unknown."""
+    try:
+        with open("/proc/meminfo") as stream:
+            for line in stream:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _bytes_text(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} PB"
+
+
+def check_log_memory(n_ticks: int, log_every: int, row_bytes: int, duration: float, rate: float) -> None:
+    """Raise ValueError when the log of `n_ticks` ticks, every `log_every`-th kept, could not fit in memory."""
+    n_rows = -(-n_ticks // log_every)
+    needed = n_rows * (row_bytes + DIAGNOSTIC_ROW_BYTES) * LOG_MEMORY_FACTOR
+    available = _available_memory_bytes()
+    if available is None or needed <= 0.8 * available:
+        return
+    every = math.ceil(log_every * needed / (0.8 * available))
+    raise ValueError(
+        f"duration {duration:g} s at {rate:g} Hz logs {n_rows:,} ticks (every {log_every}), about {_bytes_text(needed)} "
+        f"in memory, more than the {_bytes_text(available)} available; shorten the duration or keep every N-th tick "
+        f"(--log-every N, log_every=N) with N >= {every}"
+    )
+
+
+class _Recorder:
+    """The loop's rows: every tick of a block at full rate, decimated into the run log when the block is full.
+
+    The loop writes row `i` of the block's channels (`LogBuilder`) and the
+    tick's diagnostics; `flush` converts the diagnostics to columns, copies
+    every `log_every`-th tick into the log (a `LogBuilder` grown in chunks)
+    and, when ticks are skipped, feeds all of them to `TickStatistics` so
+    the summary still sees every tick. Memory: one block plus the log.
+    """
+
+    def __init__(self, plant, params: Params, aux_size: int, n_ticks: int, log_every: int):
+        self.plant, self.params, self.log_every = plant, params, int(log_every)
+        self.block = LogBuilder(min(LOG_BLOCK_TICKS, n_ticks))
+        self.log = LogBuilder(min(4 * LOG_BLOCK_TICKS, n_ticks), chunk=4 * LOG_BLOCK_TICKS, limit=-(-n_ticks // self.log_every))
+        for name, shape, dtype in (
+            ("t", (), float), ("_x", (plant.log_size,), float), ("_aux", (aux_size,), float), ("_est", (24,), float),
+            ("_cmd", (3,), float), ("_act", (12,), float), ("_misc", (10,), float), ("contact_mode", (), np.int8),
+            ("patch", (), np.int16), ("est_contact", (), np.int8),
+        ):  # fmt: skip
+            self.block.channel(name, shape, dtype)
+            self.log.channel(name, shape, dtype)
+        self.codes = DiagnosticCodes()
+        self.skipped: set[str] = set()
+        self.diagnostics_logger = DiagnosticsLogger(self.block, self.codes, self.skipped)
+        self.diagnostics: list[dict] = []
+        self.first_tick = 0  # tick index of the block's row 0
+        self.statistics = TickStatistics(params.robot.l0) if self.log_every > 1 else None
+
+    @property
+    def capacity(self) -> int:
+        return self.block.capacity
+
+    def flush(self, n_rows: int, events: list, no_wind: bool) -> None:
+        """Move the block's first n_rows (whole ticks) into the log; the block is empty afterwards."""
+        if n_rows > 0:
+            self.diagnostics_logger.log_all(self.diagnostics[:n_rows])
+            arrays = {name: a[:n_rows] for name, a in self.block.arrays.items()}
+            if no_wind:
+                arrays["_misc"][:, 3:8] = 0.0
+            first = (-self.first_tick) % self.log_every  # the block row of the first tick k with k % log_every == 0
+            kept = range(first, n_rows, self.log_every)
+            start = self.log.count
+            self.log.grow(start + len(kept))
+            for name, a in arrays.items():
+                self.log.channel(name, a.shape[1:], a.dtype)[start : start + len(kept)] = a[first::self.log_every]
+            self.log.count = start + len(kept)
+            if self.statistics is not None:
+                self.statistics.update(_signals(self.plant, arrays, self.params), events)
+        self.first_tick += n_rows
+        self.block.reset()
+        self.diagnostics = []
+
+    def finish(self, events: list) -> dict:
+        if self.statistics is not None:
+            self.statistics.finish(events)
+        return self.log.finish()
 
 
 def simulate(
@@ -110,6 +215,7 @@ def simulate(
     integrator_settings: IntegratorSettings | None = None,
     stop_on_fall: bool = True,
     timing: str | None = None,
+    log_every: int = 1,
 ) -> SimResult:
     """Run `scenario` with `controller` in the loop on the chosen plant.
 
@@ -119,11 +225,11 @@ def simulate(
     "ideal", "realistic" or a `SensingPreset` (default: the scenario's);
     seed (default: the scenario's) drives every random stream (terrain noise,
     sensors, latency, wind) through one `numpy.random.SeedSequence`;
-    duration (s, default: the scenario's); propellers_enabled=False forces
-    zero thrust (the controller is expected to be built leg-only by the
-    caller); plant_options: keyword arguments of the plant class;
-    stop_on_fall: end the run at the first fall (trunk or rotor on the
-    ground, |roll| or |pitch| above 60 deg) or plant failure.
+    duration (s, default: the scenario's; at least one control tick);
+    propellers_enabled=False forces zero thrust (the controller is expected
+    to be built leg-only by the caller); plant_options: keyword arguments of
+    the plant class; stop_on_fall: end the run at the first fall (trunk or
+    rotor on the ground, |roll| or |pitch| above 60 deg) or plant failure.
     timing: "modeled" or "wallclock" overrides the mode of the controller's
     timing model (`hopopt.timing`; default: the model's own, "modeled" for
     the packaged ones). The actuation of the tick at t_k is applied at
@@ -132,6 +238,16 @@ def simulate(
     t_k+1 is dropped and the previous one holds (`late_tick`). A controller
     with `bind_clock` gets the run's clock for its own (solve) latencies; one
     without a `timing` attribute has zero compute latency.
+    log_every: keep every N-th tick in the log (ticks 0, N, 2N, ...); the
+    events are all kept, `events_in_tick` counts the kept tick's own, and
+    the summary's per-tick metrics see every tick
+    (`meta["tick_statistics"]`, `hopopt.sim.statistics`). The log grows as
+    it fills; a run whose log could not fit in the available memory is
+    refused before it starts (ValueError saying how to shorten it).
+    Interrupted (SIGINT, or a signal the caller turned into a
+    KeyboardInterrupt), it raises `RunInterrupted` holding the run up to
+    the last whole tick. The units of the signals are in `meta["units"]`
+    (`RunLog.unit`).
     """
     if not isinstance(params, Params):
         raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
@@ -146,8 +262,18 @@ def simulate(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer (got {seed!r})")
     duration = scenario.duration if duration is None else duration
-    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+    if isinstance(duration, bool) or not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be a positive number of seconds (got {duration!r})")
+    period = 1.0 / rate
+    n_ticks = int(round(duration * rate))
+    if n_ticks < 1:
+        raise ValueError(
+            f"duration {duration:g} s is shorter than one control tick ({1e3 * period:g} ms at {rate:g} Hz); "
+            f"give at least {period:g} s"
+        )
+    if isinstance(log_every, bool) or not isinstance(log_every, (int, np.integer)) or log_every < 1:
+        raise ValueError(f"log_every must be a positive integer number of ticks (got {log_every!r})")
+    log_every = int(log_every)
 
     wall_start = time.perf_counter()
     timing_model = run_timing(controller, timing)
@@ -162,155 +288,160 @@ def simulate(
     terrain = scenario.terrain.realize(rng_terrain)
     the_plant = make_plant(plant, params, terrain, **(plant_options or {}))
     integrator = HybridIntegrator(the_plant, integrator_settings)
-    estimator = Estimator(params, sensing_preset, rng_sensors)
-    period = 1.0 / rate
+    faults = FaultModel(scenario.faults)  # fault injection (hopopt.sim.faults): sensors, link delay, rotors
+    estimator = Estimator(params, sensing_preset, rng_sensors, faults=faults)
     latency = LatencyModel(sensing_preset, rng_latency, period)
     disturbances = DisturbanceModel(scenario.disturbances(params), rng_wind)
     actuators = Actuators(params, propellers_enabled=propellers_enabled)
     schedule = scenario.command
 
     state = the_plant.reset(_initial_condition(params, scenario, terrain, the_plant.leg))
-    n_ticks = int(round(duration * rate))
     records: list[EventRecord] = []
     u_prev = the_plant.pack_input(np.zeros(3), np.zeros(3))
     integrator.start(state, u_prev, 0.0, records)
+    recorder = _Recorder(the_plant, params, len(integrator.last_aux), n_ticks, log_every)
+    check_log_memory(n_ticks, log_every, recorder.log.row_bytes, duration, rate)
 
     first = the_plant.state_vector(state)
     estimator.reset(0.0, first.p, first.v, float(np.linalg.norm(the_plant.true_state(state).p_foot)))
     estimate0 = estimator.measure(0.0, first.p, first.v, first.R, first.omega, first.q, first.qd)
     controller.reset(estimate0)
 
-    builder = LogBuilder(n_ticks)
-    ch_t = builder.channel("t")
-    ch_x = builder.channel("_x", (the_plant.log_size,))
-    ch_aux = builder.channel("_aux", (len(integrator.last_aux),))
-    ch_est = builder.channel("_est", (24,))
-    ch_cmd = builder.channel("_cmd", (3,))
-    ch_act = builder.channel("_act", (12,))
-    ch_misc = builder.channel("_misc", (10,))
-    ch_mode = builder.channel("contact_mode", (), np.int8)
-    ch_patch = builder.channel("patch", (), np.int16)
-    ch_est_contact = builder.channel("est_contact", (), np.int8)
-    codes = _Codes()
+    block = recorder.block.arrays
+    ch_t, ch_x, ch_aux, ch_est = block["t"], block["_x"], block["_aux"], block["_est"]
+    ch_cmd, ch_act, ch_misc = block["_cmd"], block["_act"], block["_misc"]
+    ch_mode, ch_patch, ch_est_contact = block["contact_mode"], block["patch"], block["est_contact"]
     F_wind = np.zeros(3)
-    skipped_diagnostics: set[str] = set()
 
     fall_detector = _FallDetector(params, terrain)
     fell, fall_time, fall_reason = False, None, None
-    tick_times = np.arange(n_ticks) * period
-    v_des_table = np.column_stack([np.interp(tick_times, schedule.t, schedule.v_x), np.interp(tick_times, schedule.t, schedule.v_y)])
-    v_des_rows = v_des_table.tolist()  # floats: cheap to compare
+    h_des = np.nan if schedule.h_des is None else schedule.h_des
     command: Command | None = None
-    diagnostics_log: list[dict] = []  # converted to signals after the loop (cheaper than per-tick writes)
+    v_des_table, v_des_rows, command_row = None, None, None
     has_wind = scenario.wind is not None
-    bar = None
-    if progress and sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_ticks, unit="tick", desc=f"{scenario.name}/{the_plant.name}", mininterval=0.5, leave=False)
+    bar = RunProgress(n_ticks, period, f"{scenario.name}/{the_plant.name}", enabled=progress)
     loop_start = time.perf_counter()
     sv = the_plant.state_vector(state)
     applied = actuators.apply(np.zeros(3), np.zeros(3))  # what holds before the first actuation arrives
     n_late_ticks = 0
-    for k in range(n_ticks):
-        t = k * period
-        estimate = estimator.measure(t, sv.p, sv.v, sv.R, sv.omega, sv.q, sv.qd)
-        if command is None or v_des_rows[k] != v_des_rows[k - 1]:
-            command = Command(v_xy_des=v_des_table[k], h_des=schedule.h_des)
-        tic = time.perf_counter()
-        actuation = controller.step(t, estimate, command)
-        wall_step_s = time.perf_counter() - tic  # a diagnostic; the loop uses the clock's latency
-        compute_latency = clock.tick_latency(wall_step_s)
-        delay = latency.sample() + compute_latency
-        late_tick = delay >= period
-        if late_tick:
-            # Arrives at or after the next tick: dropped, the previous actuation holds (hopopt.timing).
-            n_late_ticks += 1
-            u_new = u_prev
-        else:
-            applied = actuators.apply(actuation.tau_m, actuation.thrusts)
-        if has_wind:
-            F_wind = disturbances.wind_force(sv.v)
-            disturbances.advance_wind(period)
+    ticks_done = 0  # whole ticks: logged, integrated, checked
+    interrupt_signal = None
+    i = 0  # the tick's row in the recorder's block
+    try:
+        for k in range(n_ticks):
+            t = k * period
+            if i == 0:  # a new block: its commanded velocities
+                block_times = (recorder.first_tick + np.arange(recorder.capacity)) * period
+                v_des_table = np.column_stack([np.interp(block_times, schedule.t, schedule.v_x),
+                                               np.interp(block_times, schedule.t, schedule.v_y)])
+                v_des_rows = v_des_table.tolist()  # floats: cheap to compare
+            estimate = estimator.measure(t, sv.p, sv.v, sv.R, sv.omega, sv.q, sv.qd)
+            if command is None or v_des_rows[i] != command_row:
+                command = Command(v_xy_des=v_des_table[i], h_des=schedule.h_des)
+                command_row = v_des_rows[i]
+            tic = time.perf_counter()
+            actuation = controller.step(t, estimate, command)
+            wall_step_s = time.perf_counter() - tic  # a diagnostic; the loop uses the clock's latency
+            compute_latency = clock.tick_latency(wall_step_s)
+            delay = faults.link_delay(t, latency.sample()) + compute_latency  # fault injection: a latency spike replaces the link delay
+            late_tick = delay >= period
+            if late_tick:
+                # Arrives at or after the next tick: dropped, the previous actuation holds (hopopt.timing).
+                n_late_ticks += 1
+                u_new = u_prev
+            else:
+                applied = actuators.apply(actuation.tau_m, actuation.thrusts)
+            if has_wind:
+                F_wind = disturbances.wind_force(sv.v)
+                disturbances.advance_wind(period)
 
-        # Log the tick (the state sampled at t, before the new actuation acts; t and the command after the loop).
-        ch_x[k] = the_plant.log_vector(state)
-        np.concatenate((estimate.p, estimate.v, estimate.R.ravel(), estimate.omega, estimate.q, estimate.qd), out=ch_est[k])
-        np.concatenate((actuation.tau_m, actuation.thrusts, applied.tau_m, applied.thrust_cmd), out=ch_act[k])  # applied: held if late
-        ch_mode[k] = int(state.mode)
-        ch_est_contact[k] = estimator.stance
-        ch_patch[k] = state.patch
-        diagnostics_log.append(actuation.diagnostics)
+            # Record the tick (the state sampled at t, before the new actuation acts).
+            ch_t[i] = t
+            ch_x[i] = the_plant.log_vector(state)
+            np.concatenate((estimate.p, estimate.v, estimate.R.ravel(), estimate.omega, estimate.q, estimate.qd), out=ch_est[i])
+            ch_cmd[i, 0:2] = v_des_table[i]
+            ch_cmd[i, 2] = h_des
+            np.concatenate((actuation.tau_m, actuation.thrusts, applied.tau_m, applied.thrust_cmd), out=ch_act[i])  # applied: held if late
+            ch_mode[i] = int(state.mode)
+            ch_est_contact[i] = estimator.stance
+            ch_patch[i] = state.patch
+            recorder.diagnostics.append(actuation.diagnostics)
 
-        # Integrate to the next tick under the zero-order hold.
-        t_next = (k + 1) * period
-        t_apply = t + delay
-        breaks = disturbances.breakpoints(t, t_next) if disturbances.pushes else ()
-        if breaks:
-            cuts = sorted({t, t_next, *([t_apply] if delay > 0 and not late_tick else []), *breaks})
-        elif delay > 0 and not late_tick:
-            cuts = (t, t_apply, t_next)
-        else:
-            cuts = (t, t_next)
-        if not late_tick:
-            u_new = the_plant.pack_input(applied.tau_m, applied.thrust_cmd, F_wind)
-        elif has_wind:
-            u_new = u_new.copy()
-            u_new[6:9] = F_wind
-        if has_wind:
-            u_prev = u_prev.copy()
-            u_prev[6:9] = F_wind  # the wind of this tick acts under the previous actuation too
-        n_events_before = len(records)
-        try:
-            for i in range(len(cuts) - 1):
-                a, b = cuts[i], cuts[i + 1]
-                u = u_prev if a < t_apply else u_new
-                if disturbances.pushes:
-                    push = disturbances.push_inputs(0.5 * (a + b), sv.R)
-                    if push.active:
-                        u = u.copy()
-                        u[6:9] += push.F_extra
-                        u[9:12] += push.tau_extra
-                        u[12:15] = push.F_point
-                        u[15:18] = push.r_point
-                integrator.advance(state, u, a, b, records)
-                if i == 0:
-                    ch_aux[k] = integrator.start_aux
-            reason = the_plant.check(state)
-        except PlantError as err:  # raised by a plant whose state left its domain mid-step
-            reason = f"plant: {err}"
-        u_prev = u_new
-        misc = ch_misc[k]
-        misc[0], misc[1], misc[2] = wall_step_s * 1e6, delay, len(records) - n_events_before
-        misc[8], misc[9] = compute_latency, late_tick
-        if has_wind:
-            misc[3:6] = F_wind
-            misc[6:8] = disturbances.wind_velocity[:2]
-        builder.count = k + 1
-        sv = the_plant.state_vector(state)  # the next tick's sample
-        if reason is None:
-            reason = fall_detector(sv)
-        if reason is not None:
-            fell, fall_time, fall_reason = True, t_next, reason
-            if stop_on_fall:
-                break
-        if bar is not None and k % 50 == 49:
-            bar.update(50)
-    if bar is not None:
+            # Integrate to the next tick under the zero-order hold.
+            t_next = (k + 1) * period
+            t_apply = t + delay
+            breaks = disturbances.breakpoints(t, t_next) if disturbances.pushes else ()
+            if faults.rotors:  # fault injection: a stuck rotor's start and end split the interval too
+                breaks = sorted({*breaks, *faults.breakpoints(t, t_next)})
+            if breaks:
+                cuts = sorted({t, t_next, *([t_apply] if delay > 0 and not late_tick else []), *breaks})
+            elif delay > 0 and not late_tick:
+                cuts = (t, t_apply, t_next)
+            else:
+                cuts = (t, t_next)
+            if not late_tick:
+                u_new = the_plant.pack_input(applied.tau_m, applied.thrust_cmd, F_wind)
+            elif has_wind:
+                u_new = u_new.copy()
+                u_new[6:9] = F_wind
+            if has_wind:
+                u_prev = u_prev.copy()
+                u_prev[6:9] = F_wind  # the wind of this tick acts under the previous actuation too
+            n_events_before = len(records)
+            try:
+                for j in range(len(cuts) - 1):
+                    a, b = cuts[j], cuts[j + 1]
+                    u = u_prev if a < t_apply else u_new
+                    if disturbances.pushes:
+                        push = disturbances.push_inputs(0.5 * (a + b), sv.R)
+                        if push.active:
+                            u = u.copy()
+                            u[6:9] += push.F_extra
+                            u[9:12] += push.tau_extra
+                            u[12:15] = push.F_point
+                            u[15:18] = push.r_point
+                    if faults.rotors:  # fault injection: a stuck rotor's thrust command is 0 at the plant input
+                        u = faults.plant_input(0.5 * (a + b), u)
+                    integrator.advance(state, u, a, b, records)
+                    if j == 0:
+                        ch_aux[i] = integrator.start_aux
+                reason = the_plant.check(state)
+            except PlantError as err:  # raised by a plant whose state left its domain mid-step
+                reason = f"plant: {err}"
+            u_prev = u_new
+            misc = ch_misc[i]
+            misc[0], misc[1], misc[2] = wall_step_s * 1e6, delay, len(records) - n_events_before
+            misc[8], misc[9] = compute_latency, late_tick
+            if has_wind:
+                misc[3:6] = F_wind
+                misc[6:8] = disturbances.wind_velocity[:2]
+            ticks_done = k + 1
+            i += 1
+            sv = the_plant.state_vector(state)  # the next tick's sample
+            if reason is None:
+                reason = fall_detector(sv)
+            if i == recorder.capacity:
+                recorder.flush(i, records, not has_wind)
+                i = 0
+            if reason is not None:
+                fell, fall_time, fall_reason = True, t_next, reason
+                if stop_on_fall:
+                    break
+            if k % 50 == 49:
+                bar.update(ticks_done)
+    except KeyboardInterrupt as interrupt:  # keep the whole ticks so far; RunInterrupted below
+        interrupt_signal = getattr(interrupt, "signal_name", "SIGINT")
+    finally:
         bar.close()
 
-    builder.count = n_logged = len(diagnostics_log)
-    # The per-tick values known before the run: the tick times, the command, no wind.
-    ch_t[:n_logged] = tick_times[:n_logged]
-    ch_cmd[:n_logged, 0:2] = v_des_table[:n_logged]
-    ch_cmd[:n_logged, 2] = np.nan if schedule.h_des is None else schedule.h_des
-    if not has_wind:
-        ch_misc[:n_logged, 3:8] = 0.0
-    _DiagnosticsLogger(builder, codes, skipped_diagnostics).log_all(diagnostics_log)
-    arrays = builder.finish()
+    # Whole ticks only: an interrupted tick's partial row is dropped.
+    recorder.flush(ticks_done - recorder.first_tick, records, not has_wind)
+    records = [e for e in records if e.t <= ticks_done * period] if interrupt_signal else records
+    arrays = recorder.finish(records)
     signals = _signals(the_plant, arrays, params)
+    faults.log_signals(signals)  # fault injection: the `fault_active` bits; a stuck rotor's thrust_applied is 0
     loop_wall = time.perf_counter() - loop_start  # the loop and the log's assembly
-    sim_time = builder.count * period
+    sim_time = ticks_done * period
     meta = {
         "scenario": scenario.name,
         "scenario_path": scenario.source_path,
@@ -321,6 +452,10 @@ def simulate(
         "seed": int(seed),
         "duration_s": float(duration),
         "simulated_s": float(sim_time),
+        "ticks": int(ticks_done),
+        "log_every": log_every,
+        "interrupted": interrupt_signal is not None,
+        "interrupt_signal": interrupt_signal,
         "propellers_enabled": bool(propellers_enabled),
         "params_source": params.source_path,
         "fell": fell,
@@ -334,120 +469,22 @@ def simulate(
         "wall_realtime_factor": sim_time / loop_wall if loop_wall > 0 else math.inf,
         "contact_modes": {m.name.lower(): int(m) for m in ContactMode},
         "patches": [p.name for p in terrain.patches],
-        "diagnostic_codes": codes.codes,
-        "diagnostics_not_logged": sorted(skipped_diagnostics),
+        "diagnostic_codes": recorder.codes.codes,
+        "diagnostics_not_logged": sorted(recorder.skipped),
         "integrator": {"steps": integrator.n_steps, "root_evaluations": integrator.n_root_evaluations,
                        "zeno": integrator.n_zeno},
         "l0": params.robot.l0,
+        "units": signal_units(signals, getattr(controller, "diagnostic_units", None)),
     }  # fmt: skip
+    if recorder.statistics is not None:
+        meta["tick_statistics"] = recorder.statistics.to_dict()
+    # Fault injection and pushes as they acted (hopopt.sim.faults, DisturbanceModel.acted_pushes): the figures mark both.
+    meta.update(faults=faults.records(sim_time), fault_bits=dict(FAULT_BITS), pushes=disturbances.acted_pushes(sim_time))
     log = RunLog(signals, records, meta)
-    return SimResult(log=log, events=records, meta=meta)
-
-
-class _DiagnosticsLogger:
-    """Writes a controller's diagnostics dict into per-key channels (numbers, small arrays, string codes).
-
-    The channel of each key is set up at its first appearance (float for
-    numbers and booleans, the value's shape for arrays up to 64 entries, an
-    integer code for strings and enums); values of another type later are
-    skipped and listed in the run's metadata.
-    """
-
-    def __init__(self, builder: LogBuilder, codes: "_Codes", skipped: set):
-        self.builder, self.codes, self.skipped = builder, codes, skipped
-        self.keys = None
-        self.writers: list = []
-
-    def _setup(self, diagnostics: dict) -> None:
-        known = {w[0] for w in self.writers}
-        for key, value in diagnostics.items():
-            if key in known or key in self.skipped:
-                continue
-            name = "phase" if key == "phase" else f"diag_{key}"
-            if isinstance(value, Enum):
-                value = value.value
-            if isinstance(value, str):
-                self.writers.append((key, self.builder.channel(name, (), np.int16), True))
-            elif isinstance(value, (bool, np.bool_, int, float, np.integer, np.floating)):
-                self.writers.append((key, self.builder.channel(name, (), float), False))
-            else:
-                try:
-                    array = np.asarray(value, dtype=float)
-                except (TypeError, ValueError):
-                    self.skipped.add(key)
-                    continue
-                if array.size > 64:
-                    self.skipped.add(key)
-                    continue
-                self.writers.append((key, self.builder.channel(name, array.shape, float), False))
-        self.keys = set(diagnostics.keys())
-
-    def log(self, k: int, diagnostics: dict) -> None:
-        """Write the diagnostics of tick k."""
-        if self.keys is None or diagnostics.keys() != self.keys:
-            self._setup(diagnostics)
-        for key, channel, coded in self.writers:
-            self._write(k, key, channel, coded, diagnostics.get(key))
-
-    def log_all(self, diagnostics_log: list[dict]) -> None:
-        """Write the diagnostics of ticks 0, 1, ... (the result of `log` tick by tick, a column at a time).
-
-        Runs of ticks with the same keys share their writers. A numeric
-        column is converted by one `np.asarray` when that gives the channel's
-        shape (a missing value, None, becomes NaN there, the channel's fill:
-        the same as skipping it); otherwise (an array of another shape, a
-        value that does not convert) it is written tick by tick. String codes
-        are assigned tick by tick, in the order `log` would assign them.
-        """
-        start = 0
-        while start < len(diagnostics_log):
-            first = diagnostics_log[start]
-            if self.keys is None or first.keys() != self.keys:
-                self._setup(first)
-            stop = start + 1
-            while stop < len(diagnostics_log) and diagnostics_log[stop].keys() == self.keys:
-                stop += 1
-            run = diagnostics_log[start:stop]
-            # Writers of keys this run lacks have nothing to write (a missing value is skipped).
-            writers = [w for w in self.writers if w[0] in self.keys]
-            if writers:
-                # One pass over the dicts (a tuple of values per tick), then one column per key.
-                getter = operator.itemgetter(*(key for key, _, _ in writers))
-                rows = [getter(d) for d in run]
-                columns = list(zip(*rows)) if len(writers) > 1 else [rows]
-                coded = []
-                for (key, channel, is_coded), column in zip(writers, columns):
-                    if is_coded:
-                        coded.append((key, channel, column))
-                    else:
-                        self._write_column(start, key, channel, column)
-                for i in range(len(run)):
-                    for key, channel, column in coded:
-                        self._write(start + i, key, channel, True, column[i])
-            start = stop
-
-    def _write_column(self, start: int, key: str, channel: np.ndarray, values) -> None:
-        rows = channel[start : start + len(values)]
-        try:
-            column = np.asarray(values, dtype=float)
-        except (TypeError, ValueError):
-            column = None
-        if column is not None and column.shape == rows.shape:
-            rows[...] = column
-            return
-        for k, value in enumerate(values, start):
-            self._write(k, key, channel, False, value)
-
-    def _write(self, k: int, key: str, channel: np.ndarray, coded: bool, value) -> None:
-        if value is None:
-            return
-        try:
-            if coded:
-                channel[k] = self.codes.code(key, str(value.value if isinstance(value, Enum) else value))
-            else:
-                channel[k] = value
-        except (TypeError, ValueError):
-            self.skipped.add(key)
+    result = SimResult(log=log, events=records, meta=meta)
+    if interrupt_signal is not None:
+        raise RunInterrupted(result, interrupt_signal)
+    return result
 
 
 class _FallDetector:

@@ -336,7 +336,8 @@ def run_points(points: Iterable[RunPoint], workers: int | None = 0, scheduler: s
 
     workers=0 (default): in this process, no Dask; N: a LocalCluster of N processes;
     scheduler/client: an existing cluster. A point built with `keep_log=True` gets its
-    `RunLog` as ``row["log"]``. Raises KeyboardInterrupt if interrupted.
+    `RunLog` as ``row["log"]``. Raises `RunsInterrupted` (a KeyboardInterrupt holding the
+    finished rows) if interrupted.
     """
     points = list(points)
     rows: dict[str, dict] = {}
@@ -357,8 +358,16 @@ def run_points(points: Iterable[RunPoint], workers: int | None = 0, scheduler: s
         if bar is not None:
             bar.close()
     if interrupted:
-        raise KeyboardInterrupt
+        raise RunsInterrupted([{**rows[p.key], **p.labels()} for p in points if p.key in rows], len(points))
     return [{**rows[p.key], **p.labels()} for p in points]
+
+
+class RunsInterrupted(KeyboardInterrupt):
+    """`run_points` was interrupted: `rows` are the runs that finished (in the points' order), of `total`."""
+
+    def __init__(self, rows: list[dict], total: int):
+        super().__init__(f"interrupted after {len(rows)} of {total} runs")
+        self.rows, self.total = rows, total
 
 
 def _log_from_bytes(data: bytes):
