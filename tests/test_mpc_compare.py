@@ -100,3 +100,73 @@ def test_compare_refuses_unequal_conditions(runs, tmp_path):
         compare_runs({}, tmp_path)
     with pytest.raises(TypeError):
         compare_runs({"hfa": [object()]}, tmp_path)
+
+
+def test_seed_statistics_are_the_median_and_range_over_the_seeds(runs):
+    from hopopt.analysis.compare import seed_statistics
+
+    logs = [r.log for r in runs["hfa"]]
+    stats = seed_statistics(logs, lambda log: np.degrees(log["roll"]))
+    n = min(len(log) for log in logs)
+    stack = np.degrees(np.stack([log["roll"][:n] for log in logs]))  # the runs tick together: row k is tick k of each
+    np.testing.assert_allclose(stats.median[:n], np.median(stack, axis=0), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(stats.lo[:n], stack.min(axis=0))
+    np.testing.assert_array_equal(stats.hi[:n], stack.max(axis=0))
+    assert np.all(stats.alive[:n] == len(logs))
+    # A run that stops early (a fall) leaves the statistics at its last tick; the others make them after it.
+    short = logs[0]
+    cut = type(short)({name: short[name][: n // 2] for name in short.names}, short.events, short.meta)
+    partial = seed_statistics([cut, logs[1]], lambda log: log["v_x"])
+    np.testing.assert_array_equal(partial.alive[: n // 2], 2)
+    np.testing.assert_array_equal(partial.alive[n // 2 : n], 1)
+    np.testing.assert_array_equal(partial.median[n // 2 : n], logs[1]["v_x"][n // 2 : n])
+
+
+def test_compare_figures_draw_every_seed_and_keep_the_logs(runs, tmp_path):
+    from hopopt.analysis.compare import draw_seed_figure, seed_statistics
+    from hopopt.analysis.run_figures import PNG_DPI, pixel_envelope
+    from hopopt.sim.log import RunLog
+
+    rows = compare_runs(runs, tmp_path, keep_logs=True)
+    logs_by_name = {name: [r.log for r in results] for name, results in runs.items()}
+    for row in rows:  # every run's log, as it was
+        results = runs[row["controller"]]
+        assert row["logs"] == [f"logs/{row['controller']}_seed{r.log.meta['seed']}/log.npz" for r in results]
+        for path, result in zip(row["logs"], results):
+            kept = RunLog.load(tmp_path / path)
+            np.testing.assert_array_equal(kept["roll"], result.log["roll"])
+            assert kept.meta["seed"] == result.log.meta["seed"]
+    figure = draw_seed_figure(logs_by_name, "velocity")
+    assert "seeds [0, 1]" in figure._suptitle.get_text()
+    box = figure.axes[0].get_position()
+    n_columns = int(round(figure.get_figwidth() * (box.x1 - box.x0) * PNG_DPI))
+    reference = logs_by_name["hfa"][0]
+    contact = reference["contact_mode"] != 0
+    for ax, signal in zip(figure.axes, ("v_x", "v_y")):
+        assert ax.get_ylabel() == f"{signal} [m/s]"  # the unit style of run.png
+        (stance,) = [c for c in ax.collections if c.get_gid() == "stance"]  # the reference run's: hfa seed 0
+        assert len(stance.get_paths()) == int(contact[0]) + int(np.sum(contact[1:] & ~contact[:-1]))
+        for name, logs in logs_by_name.items():
+            stats = seed_statistics(logs, lambda log: log[signal])
+            (median,) = [line for line in ax.lines if line.get_gid() == f"median:{name}"]
+            t0, t1 = ax.get_xlim()
+            drawn = pixel_envelope(median.get_xdata(), median.get_ydata(), n_columns, (t0, t1))
+            exact = pixel_envelope(stats.t, stats.median, n_columns, (t0, t1))
+            np.testing.assert_array_equal(drawn.lo, exact.lo)
+            np.testing.assert_array_equal(drawn.hi, exact.hi)
+            (band,) = [c for c in ax.collections if c.get_gid() == f"range:{name}"]
+            y = np.concatenate([p.vertices[:, 1] for p in band.get_paths()])
+            assert y.min() == pytest.approx(np.nanmin(stats.lo)) and y.max() == pytest.approx(np.nanmax(stats.hi))
+    legend = figure.axes[0].get_legend()
+    figure.draw_without_rendering()
+    assert legend.get_window_extent().x0 >= figure.axes[0].get_window_extent().x1  # outside the data
+    assert "stance of hfa" in " ".join(t.get_text() for t in legend.get_texts())
+    with pytest.raises(ValueError, match="figure_name"):
+        draw_seed_figure(logs_by_name, "thrust")
+
+
+def test_cli_compare_takes_keep_logs():
+    from hopopt.cli import build_parser
+
+    assert build_parser().parse_args(["compare", "indoor", "--keep-logs"]).keep_logs is True
+    assert build_parser().parse_args(["compare", "indoor"]).keep_logs is False

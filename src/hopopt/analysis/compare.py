@@ -10,7 +10,12 @@ sensing for every controller; `SimResult`s of `hopopt.sim.simulate`, or
   `ROW_KEYS` (units in the names);
 * `compare.md`: the same table in Markdown;
 * `attitude.png`, `velocity.png`: roll/pitch and horizontal velocity (with
-  the command) of the first run of every controller, overlaid.
+  the command) over every seed: per controller the median over the seeds as
+  a line and their min-max range as a band (`seed_statistics`; a run that
+  fell leaves them at its fall, marked x); the stance shading, pushes and
+  faults are the reference run's (the first controller's first seed), as
+  the legend says; the same units and pixel-column reduction as `run.png`;
+* with `keep_logs=True`, `logs/CONTROLLER_seedN/log.npz`: every run's log.
 
 Every number is measured from the logs of these runs (plant truth for the
 motion, the controller's own wall-clock time for the compute figures):
@@ -50,16 +55,21 @@ from __future__ import annotations
 
 import json
 import math
-import os
+import re
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hopopt.analysis.metrics import hop_touchdowns, timing_counts
-from hopopt.fileio import mkstemp_public, write_bytes_atomically
+from hopopt.fileio import write_bytes_atomically
 from hopopt.sim.log import RunLog
 
-__all__ = ["compare_runs", "ROW_KEYS", "DEADLINE_US", "row_for_runs", "markdown_table"]
+__all__ = [
+    "compare_runs", "ROW_KEYS", "DEADLINE_US", "row_for_runs", "markdown_table", "seed_statistics", "SeedStatistics",
+    "draw_seed_figure", "FIGURE_PANELS",
+]  # fmt: skip
 
 DEADLINE_US = 2000.0  # the paper's 500 Hz period
 AIR_DENSITY = 1.225  # kg/m^3
@@ -230,51 +240,193 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _overlay(logs_by_name: dict[str, RunLog], out_dir: Path) -> list[Path]:
-    import matplotlib
+def seed_statistics(logs: list[RunLog], values) -> SeedStatistics:
+    """Median, min and max over the runs of `values(log)` (per-tick (n,) arrays) on the longest run's tick times.
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    A run contributes up to its last tick (a run that fell leaves the
+    statistics there); `alive` counts the runs at each grid time. The runs of
+    one controller tick at the same rate, so every value is a logged one
+    (np.interp at the ticks themselves).
+    """
+    if not logs:
+        raise ValueError("seed_statistics needs at least one run")
+    grid = np.asarray(max(logs, key=len)["t"], dtype=float)
+    stack = np.full((len(logs), grid.size), np.nan)
+    for k, log in enumerate(logs):
+        t = np.asarray(log["t"], dtype=float)
+        y = np.asarray(values(log), dtype=float)
+        if y.shape != t.shape:
+            raise ValueError(f"values(log) must be one number per tick (got shape {y.shape} for {t.size} ticks)")
+        if t.size:
+            stack[k] = np.interp(grid, t, y, left=np.nan, right=np.nan)
+    alive = np.isfinite(stack).sum(axis=0)
+    some = alive > 0
+    median = np.full(grid.size, np.nan)
+    lo = np.full(grid.size, np.nan)
+    hi = np.full(grid.size, np.nan)
+    if some.any():
+        part = stack[:, some]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            median[some] = np.nanmedian(part, axis=0)
+            lo[some] = np.nanmin(part, axis=0)
+            hi[some] = np.nanmax(part, axis=0)
+    return SeedStatistics(t=grid, median=median, lo=lo, hi=hi, alive=alive)
+
+
+@dataclass(frozen=True)
+class SeedStatistics:
+    """Per tick of the longest run: t (s), median, lo (min), hi (max) over the runs still running, alive (count)."""
+
+    t: np.ndarray
+    median: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    alive: np.ndarray
+
+
+FIGURE_PANELS = {  # figure -> [(label, values(log), command(log) or None)]
+    "attitude": [
+        ("roll [deg]", lambda log: np.degrees(log["roll"]), None),
+        ("pitch [deg]", lambda log: np.degrees(log["pitch"]), None),
+    ],
+    "velocity": [
+        ("v_x [m/s]", lambda log: log["v_x"], lambda log: log["cmd_v_x"]),
+        ("v_y [m/s]", lambda log: log["v_y"], lambda log: log["cmd_v_y"]),
+    ],
+}
+
+
+def draw_seed_figure(logs_by_name: dict[str, list[RunLog]], figure_name: str):
+    """One of the comparison figures (`FIGURE_PANELS`: "attitude" or "velocity") as a `matplotlib.figure.Figure`.
+
+    Per controller the median over the seeds (line) and their min-max
+    (band), both through the pixel-column reduction of `run.png`. Stance
+    shading, pushes and faults are those of the reference run, the first
+    controller's first run (seeds and controllers hop at different times, so
+    one run's stance is shown, and labelled as such); x marks each run's fall
+    at its time, in its controller's colour.
+    """
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    from hopopt.analysis.run_figures import (
+        AXES_LEFT, STANCE_COLOR, _draw_marks, _legend, _shade, _stance_spans, decimate_minmax, pixel_columns,
+        pixel_envelope, run_marks,
+    )  # fmt: skip
+
+    if figure_name not in FIGURE_PANELS:
+        raise ValueError(f"figure_name must be one of {', '.join(FIGURE_PANELS)} (got {figure_name!r})")
+    if not logs_by_name or not all(logs_by_name.values()):
+        raise ValueError("logs_by_name must map each controller to at least one run")
+    reference_name = next(iter(logs_by_name))
+    reference = logs_by_name[reference_name][0]
+    every = [log for logs in logs_by_name.values() for log in logs if len(log)]
+    if not every:
+        raise ValueError("every run is empty: nothing to draw")
+    t_start = min(float(log["t"][0]) for log in every)
+    t_end = max(float(log["t"][-1]) for log in every)
+    if t_end <= t_start:
+        t_end = t_start + 1e-3
+    x_range = (t_start, t_end)
+    spans = _stance_spans(reference["t"], reference["contact_mode"] != 0) if len(reference) else []
+    marks = [m for m in run_marks(reference.meta) if m.kind != "fall"]
+    seeds = [log.meta.get("seed") for log in logs_by_name[reference_name]]
+    first = reference.meta
+    width, right = 10.0, 0.76
+    n_columns = pixel_columns(width, AXES_LEFT, right)
+    rows = FIGURE_PANELS[figure_name]
+    figure = Figure(figsize=(width, 5.8))
+    axes = figure.subplots(len(rows), 1, sharex=True, squeeze=False)[:, 0]
+    figure.subplots_adjust(left=AXES_LEFT, right=right, bottom=0.13, top=0.92, hspace=0.18)
+    for ax, (label, values, command) in zip(axes, rows):
+        for k, (name, logs) in enumerate(logs_by_name.items()):
+            color = f"C{k % 10}"
+            stats = seed_statistics(logs, values)
+            lo = pixel_envelope(stats.t, stats.lo, n_columns, x_range).sampled()
+            hi = pixel_envelope(stats.t, stats.hi, n_columns, x_range).sampled()
+            ax.fill_between(lo.x, lo.lo, hi.hi, step="mid", color=color, alpha=0.2, lw=0, gid=f"range:{name}")
+            td, yd = decimate_minmax(stats.t, stats.median, n_columns, x_range)
+            ax.plot(td, yd, color=color, lw=1.0, label=f"{name}: median over {len(logs)} seeds", gid=f"median:{name}")
+            for log in logs:
+                if log.meta.get("fell") and log.meta.get("fall_time_s") is not None:
+                    ax.plot([log.meta["fall_time_s"]], [0.04], marker="x", ms=6, mew=1.5, color=color,
+                            transform=ax.get_xaxis_transform(), clip_on=False, gid=f"fall:{name}")  # fmt: skip
+        if command is not None:
+            longest = max(every, key=len)  # the command of the longest run (a run that fell stops early)
+            td, yd = decimate_minmax(longest["t"], command(longest), n_columns, x_range)
+            ax.plot(td, yd, "k--", lw=0.9, label="command", gid="command")
+        _shade(ax, spans, STANCE_COLOR, 0.6, zorder=0.4, gid="stance")
+        _draw_marks(ax, marks, t_end, top=ax is axes[0])
+        ax.set_ylabel(label)
+        ax.set_xlim(t_start, t_end)
+        ax.grid(alpha=0.25, lw=0.5)
+        ax.tick_params(labelsize=7)
+    handles, labels = axes[0].get_legend_handles_labels()
+    handles.append(Patch(facecolor="C0", alpha=0.2))
+    labels.append("band: min-max over seeds\n(controller's colour)")
+    handles.append(Patch(facecolor=STANCE_COLOR, alpha=0.6))
+    labels.append(f"stance of {reference_name},\nseed {seeds[0]} (plant contact)")
+    if any(log.meta.get("fell") for log in every):
+        handles.append(Line2D([], [], color="0.3", marker="x", ls="none", mew=1.5))
+        labels.append("fall of one run")
+        figure.text(AXES_LEFT, 0.015, "A run that fell (x) leaves the median and the band at its last tick; "
+                    "the runs still running make them.", fontsize=7)  # fmt: skip
+    if marks:
+        handles.append(Patch(facecolor="tab:orange", alpha=0.28))
+        labels.append(f"pushes/faults of {reference_name},\nseed {seeds[0]}")
+    _legend(axes[0], handles, labels)
+    axes[-1].set_xlabel("time [s]")
+    figure.suptitle(
+        f"{figure_name}: {first.get('scenario')} / {first.get('plant')} plant / {first.get('sensing')} sensing / "
+        f"seeds {seeds}: median and range over seeds", fontsize=10, parse_math=False,
+    )  # fmt: skip
+    return figure
+
+
+def _seed_figures(logs_by_name: dict[str, list[RunLog]], out_dir: Path) -> list[Path]:
+    """Write attitude.png and velocity.png (`draw_seed_figure`) into out_dir, each atomically."""
+    from hopopt.analysis.run_figures import PNG_DPI, _save, announce_if_slow
 
     paths = []
-    panels = {
-        "attitude": [("roll", "roll (deg)", np.degrees), ("pitch", "pitch (deg)", np.degrees)],
-        "velocity": [("v_x", "v_x (m/s)", None), ("v_y", "v_y (m/s)", None)],
-    }
-    for figure_name, rows in panels.items():
-        fig, axes = plt.subplots(len(rows), 1, figsize=(9, 5), sharex=True)
-        for ax, (signal, label, transform) in zip(axes, rows):
-            for name, log in logs_by_name.items():
-                y = log[signal]
-                ax.plot(log["t"], transform(y) if transform else y, label=name, linewidth=1.0)
-            if figure_name == "velocity":
-                # The command of the longest run (a run that fell stops early).
-                longest = max(logs_by_name.values(), key=len)
-                command = longest["cmd_v_x" if signal == "v_x" else "cmd_v_y"]
-                ax.plot(longest["t"], command, "k--", linewidth=0.8, label="command")
-            ax.set_ylabel(label)
-            ax.grid(alpha=0.3)
-        axes[0].legend(loc="upper right", fontsize=8, ncol=len(logs_by_name) + 1)
-        axes[-1].set_xlabel("t (s)")
-        first = next(iter(logs_by_name.values())).meta
-        fig.suptitle(f"{figure_name}: {first.get('scenario')} / {first.get('plant')} / seed {first.get('seed')}")
-        fig.tight_layout()
-        path = out_dir / f"{figure_name}.png"
-        descriptor, temporary = mkstemp_public(prefix=f".{figure_name}.", suffix=".png", dir=out_dir)
-        os.close(descriptor)
-        try:
-            fig.savefig(temporary, dpi=120)
-            os.replace(temporary, path)
-        finally:
-            plt.close(fig)
-            if os.path.exists(temporary):
-                os.unlink(temporary)
-        paths.append(path)
+    with announce_if_slow(", ".join(f"{name}.png" for name in FIGURE_PANELS) + f" into {out_dir}"):
+        for figure_name in FIGURE_PANELS:
+            path = out_dir / f"{figure_name}.png"
+            _save(draw_seed_figure(logs_by_name, figure_name), path, dpi=PNG_DPI)
+            paths.append(path)
     return paths
 
 
-def compare_runs(results_by_controller: dict, out_dir: str | Path, rotor_radius_m: float = 0.0635) -> list[dict]:
+def _log_folder_name(name: str, seed, index: int) -> str:
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "controller"
+    return f"{safe}_seed{seed if seed is not None else index}"
+
+
+def _keep_logs(logs_by_name: dict[str, list[RunLog]], out_dir: Path) -> dict[str, list[str]]:
+    """Save every run's log as out_dir/logs/CONTROLLER_seedN/log.npz; return the paths relative to out_dir."""
+    used: set[str] = set()
+    kept: dict[str, list[str]] = {}
+    for name, logs in logs_by_name.items():
+        kept[name] = []
+        for index, log in enumerate(logs):
+            folder = _log_folder_name(name, log.meta.get("seed"), index)
+            base, n = folder, 2
+            while folder in used:  # two names that sanitize alike ("a:b", "a_b")
+                folder, n = f"{base}_{n}", n + 1
+            used.add(folder)
+            path = log.save(out_dir / "logs" / folder / "log.npz")
+            kept[name].append(str(path.relative_to(out_dir)))
+    return kept
+
+
+def compare_runs(
+    results_by_controller: dict, out_dir: str | Path, rotor_radius_m: float = 0.0635, keep_logs: bool = False
+) -> list[dict]:
     """Write compare.json, compare.md, attitude.png and velocity.png into out_dir; return the rows.
+
+    keep_logs: also save every run's log as out_dir/logs/CONTROLLER_seedN/log.npz
+    (each row then lists them under "logs", relative to out_dir).
 
     results_by_controller: {controller name: [run, ...]} in the order the
     table should list them; every run of every controller must share the
@@ -311,7 +463,13 @@ def compare_runs(results_by_controller: dict, out_dir: str | Path, rotor_radius_
         raise ValueError(f"controllers were run on different seeds: {seeds}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if not isinstance(keep_logs, bool):
+        raise ValueError(f"keep_logs must be True or False (got {keep_logs!r})")
     rows = [row_for_runs(name, logs, rotor_radius_m) for name, logs in logs_by_name.items()]
+    if keep_logs:
+        kept = _keep_logs(logs_by_name, out)
+        for row in rows:
+            row["logs"] = kept[row["controller"]]
     write_bytes_atomically(out / "compare.json", (json.dumps(rows, indent=2) + "\n").encode())
     header = (
         f"# Controller comparison: {reference[0]} / {reference[1]} plant / {reference[2]} sensing, "
@@ -324,5 +482,5 @@ def compare_runs(results_by_controller: dict, out_dir: str | Path, rotor_radius_
         "column is `controller.step` measured on the machine that ran this, for information.\n\n"
     )
     write_bytes_atomically(out / "compare.md", (header + markdown_table(rows)).encode())
-    _overlay({name: logs[0] for name, logs in logs_by_name.items()}, out)
+    _seed_figures(logs_by_name, out)
     return rows
