@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import re
+import shlex
 import subprocess
 import warnings
 
@@ -454,8 +455,12 @@ def test_exported_constants_are_the_parameters(onboard_build, params):
     assert constant("HFA_H_DES_DEFAULT") == params.hfa.h_des
     assert constant("HFA_STANCE_N_IN") == params.hfa.friction_polygon_sides + 3
     assert constant("HFA_EPS_ABS_DEFAULT") == EPS_ABS
+    # build.sh is what build_onboard ran: its command lines are the reported commands (tools and arch flags aside).
     script = (onboard_build.out_dir / "build.sh").read_text()
-    assert all(command in script for command in onboard_build.commands)
+    lines = [shlex.split(line) for line in script.splitlines() if line.strip().startswith(("$", "mv "))]
+    assert [[w for w in words[1:] if w != "$HFA_ARCH_FLAGS"] for words in lines] == [
+        shlex.split(command)[1:] for command in onboard_build.commands
+    ]
     assert "-std=c++17" in script and "-ffp-contract=off" in script and "--redefine-sym malloc=hfa_rt_malloc" in script
 
 

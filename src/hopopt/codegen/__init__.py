@@ -1,23 +1,35 @@
 """Onboard twin of the HFA controller: C export of its CasADi Functions, a C++ runtime on ProxSuite, the build, a ctypes wrapper.
 
-* `export_onboard(params, out_dir) -> ExportResult`: generated C of the 10
-  Functions an `HFAController` step evaluates, the constants, the runtime
-  sources (`hopopt.codegen.export`);
+* `export_onboard(params, out_dir) -> ExportResult`: a folder that builds
+  with only a C99/C++17 compiler (no Python): generated C of the Functions an
+  `HFAController` step evaluates, the constants, the runtime sources, the
+  ProxSuite and Eigen headers with their licenses (`third_party/`), build.sh,
+  CMakeLists.txt and a README.md of the C API and the replay format
+  (`hopopt.codegen.export`, `.bundle`, `.vendor`, `.readme`);
 * `build_onboard(out_dir) -> BuildResult`: `libhfa_onboard.so` and the
-  `hfa_replay` driver with the system compiler, commands recorded
-  (`hopopt.codegen.build`);
+  `hfa_replay` driver by the folder's own build.sh (`hopopt.codegen.build`);
 * `OnboardHFAController(params, build_dir=None, propellers_enabled=True)`:
   the `Controller` protocol over the built `hfa_step` (`hopopt.codegen.onboard`);
 * `codegen_main(out_dir, build=True)`: `hopopt codegen --out DIR`.
 
-The C API for firmware is documented at the top of `runtime/hfa_runtime.hpp`.
+The C API for firmware is documented at the top of `runtime/hfa_runtime.hpp`
+and in the exported folder's README.md.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from hopopt.codegen.build import BuildError, BuildResult, IncludeDirs, build_commands, build_onboard, find_include_dirs
+from hopopt.codegen.build import (
+    LIBRARY_NAME,
+    REPLAY_NAME,
+    BuildError,
+    BuildResult,
+    IncludeDirs,
+    build_commands,
+    build_onboard,
+    find_include_dirs,
+)
 from hopopt.codegen.export import FUNCTION_NAMES, ExportResult, export_onboard, fingerprint
 from hopopt.codegen.onboard import (
     HFAInputs,
@@ -28,6 +40,7 @@ from hopopt.codegen.onboard import (
     OnboardHFAController,
     default_cache_dir,
 )
+from hopopt.codegen.vendor import THIRD_PARTY
 from hopopt.params import Params, load
 
 __all__ = [
@@ -52,30 +65,43 @@ __all__ = [
 ]
 
 
-def codegen_main(out_dir, build: bool = True, params: Params | None = None) -> int:
-    """`hopopt codegen --out DIR`: export (and build) the onboard HFA into `out_dir`, printing files and commands.
+def _say(line: str) -> None:
+    print(line, flush=True)  # each step announced before it starts, also into a pipe
 
-    params: the parameter set (default: the packaged one). Returns the exit
-    code (0); a failing compile raises BuildError with the compiler output.
+
+def codegen_main(out_dir, build: bool = True, params: Params | None = None) -> int:
+    """`hopopt codegen --out DIR`: export (and build) the self-contained onboard HFA folder `out_dir`.
+
+    Prints a line to stdout (flushed) before each step -- generating the C,
+    copying the headers, each compile and link of build.sh -- then the files,
+    the commands and the products. params: the parameter set (default: the
+    packaged one). Returns the exit code (0); a failing compile raises
+    BuildError with the compiler output.
     """
     if not isinstance(build, bool):
         raise TypeError(f"build must be a bool (got {type(build).__name__})")
     params = load() if params is None else params
-    exported = export_onboard(params, out_dir)
-    print(f"exported the HFA controller for {Path(params.source_path).name} to {exported.out_dir}")
-    print(f"fingerprint {exported.fingerprint}")
+    _say(f"exporting the HFA controller for {Path(params.source_path).name} to {out_dir}")
+    exported = export_onboard(params, out_dir, verbose=True)
+    _say(f"fingerprint {exported.fingerprint}")
     for path in exported.files:
-        print(f"  wrote {path}")
+        _say(f"  wrote {path}")
+    _say(
+        f"  wrote {exported.out_dir / THIRD_PARTY}/ ({len(exported.third_party)} files: ProxSuite {exported.proxsuite_version} "
+        f"and Eigen {exported.eigen_version} headers, licenses)"
+    )
+    _say(f"folder size {exported.n_bytes / 1e6:.1f} MB; it builds without Python: sh build.sh, or cmake (see README.md)")
     if build:
-        result = build_onboard(exported.out_dir)
-        print(f"built in {result.elapsed_s:.1f} s (commands also in {result.out_dir / 'build.sh'}):")
+        _say(f"building {LIBRARY_NAME} and {REPLAY_NAME} in {exported.out_dir} with build.sh (about 30 s) ...")
+        result = build_onboard(exported.out_dir, verbose=True)
+        _say(f"built in {result.elapsed_s:.1f} s; the commands (from {result.out_dir / 'build.sh'}):")
         for command in result.commands:
-            print(f"  {command}")
-        print(f"library: {result.library}")
+            _say(f"  {command}")
+        _say(f"library: {result.library}")
         if result.replay is not None:
-            print(f"replay driver: {result.replay}")
+            _say(f"replay driver: {result.replay}")
     else:
-        print(f"to build, run in {exported.out_dir}:")
+        _say(f"to build, run `sh build.sh` in {exported.out_dir} (no Python needed); its commands:")
         for command in build_commands(exported.out_dir):
-            print(f"  {command}")
+            _say(f"  {command}")
     return 0

@@ -1,6 +1,7 @@
-"""C export of the HFA numeric core: the 10 CasADi Functions, the constants, and the C++ runtime sources.
+"""Export of the onboard HFA: the C of the CasADi Functions, the constants, the C++ runtime, the build and its headers.
 
-`export_onboard(params, out_dir)` writes into `out_dir`:
+`export_onboard(params, out_dir)` writes a folder that builds with only a
+C99/C++17 compiler and GNU binutils (no Python; see its README.md):
 
 * `hfa_generated.c`, `hfa_generated.h`: `ca.CodeGenerator` C code of every
   Function an `HFAController` step evaluates (`FUNCTION_NAMES`, from
@@ -12,14 +13,21 @@
   fingerprint), each float written with `repr` (shortest round trip, so the C
   double is the Python double);
 * the runtime sources `hfa_runtime.hpp`, `hfa_runtime.cpp`, `hfa_arena.h`,
-  `hfa_arena.cpp`, `hfa_replay.cpp`
-  (copied from the package's `codegen/runtime/`);
-* `hfa_manifest.json`: fingerprint, Function names, versions.
+  `hfa_arena.cpp`, `hfa_replay.cpp` (copied from the package's `codegen/runtime/`);
+* `build.sh`, `CMakeLists.txt`, `cmake/aarch64-linux-gnu.cmake`: the build
+  (`hopopt.codegen.bundle`, relative paths only, tools overridable);
+* `third_party/`: the ProxSuite and Eigen headers the runtime includes, with
+  their licenses (`hopopt.codegen.vendor`);
+* `README.md`: the C API's inputs and outputs (units, frames, shapes, byte
+  offsets), the build and the replay file format (`hopopt.codegen.readme`);
+* `hfa_manifest.json` (written last): fingerprint, Function names, versions.
 
-The fingerprint is the SHA-256 of the generated code, the constants and the
-runtime sources: the library built from a folder reports it
-(`hfa_fingerprint()`), and `OnboardHFAController` refuses a library whose
-fingerprint is not the one its own parameters produce.
+The fingerprint is the SHA-256 of the generated code, the constants, the
+runtime sources and the build description (build.sh, CMakeLists.txt): the
+library built from a folder reports it (`hfa_fingerprint()`), and
+`OnboardHFAController` refuses a library whose fingerprint is not the one its
+own parameters produce. Every file is written whole or not at all (a
+temporary file renamed into place; `third_party/` as one folder).
 """
 
 from __future__ import annotations
@@ -30,10 +38,26 @@ import tempfile
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import Callable
 
 import casadi as ca
 import numpy as np
 
+from hopopt.codegen.bundle import (
+    BUILD_SCRIPT_NAME,
+    CMAKE_NAME,
+    CONFIG_NAME,
+    GENERATED_NAME,
+    MANIFEST_NAME,
+    RUNTIME_SOURCES,
+    TOOLCHAIN_NAME,
+    render_build_script,
+    render_cmakelists,
+    render_toolchain,
+)
+from hopopt.codegen.readme import README_NAME, render_readme
+from hopopt.codegen.vendor import THIRD_PARTY, collect_headers, write_third_party
+from hopopt.fileio import write_text_atomically
 from hopopt.hfa.allocation import EPS_ABS, MAX_ITER
 from hopopt.hfa.controller import HFAController
 from hopopt.models.leg3rsr import Leg3RSR
@@ -42,6 +66,8 @@ from hopopt.params import Params
 __all__ = [
     "FUNCTION_NAMES",
     "GENERATED_NAME",
+    "CONFIG_NAME",
+    "MANIFEST_NAME",
     "RUNTIME_SOURCES",
     "ExportResult",
     "RenderedSources",
@@ -65,10 +91,6 @@ FUNCTION_NAMES: tuple[str, ...] = (
     "hfa_propeller_output",
 )
 
-GENERATED_NAME = "hfa_generated"
-RUNTIME_SOURCES: tuple[str, ...] = ("hfa_runtime.hpp", "hfa_runtime.cpp", "hfa_arena.h", "hfa_arena.cpp", "hfa_replay.cpp")
-CONFIG_NAME = "hfa_config.h"
-MANIFEST_NAME = "hfa_manifest.json"
 
 
 @dataclass(frozen=True)
@@ -81,12 +103,23 @@ class RenderedSources:
 
 @dataclass(frozen=True)
 class ExportResult:
-    """What `export_onboard` wrote: the folder, the files (in write order), the Functions and the fingerprint."""
+    """What `export_onboard` wrote.
+
+    out_dir: the folder; files: the folder's own files (sources, build,
+    README, manifest last), in write order; third_party: the copied headers
+    and license texts under `out_dir/third_party`; functions, fingerprint;
+    n_bytes: the size of all of them; proxsuite_version, eigen_version: of
+    the copied headers.
+    """
 
     out_dir: Path
     files: tuple[Path, ...]
     functions: tuple[str, ...]
     fingerprint: str
+    third_party: tuple[Path, ...] = ()
+    n_bytes: int = 0
+    proxsuite_version: str = ""
+    eigen_version: str = ""
 
 
 def _check_params(params) -> Params:
@@ -136,8 +169,12 @@ def _runtime_text(name: str) -> str:
     return (resources.files("hopopt.codegen") / "runtime" / name).read_text(encoding="utf-8")
 
 
+# Build files covered by the fingerprint (they set the compile flags); the toolchain example and README are not.
+_BUILD_FILES = {BUILD_SCRIPT_NAME: render_build_script, CMAKE_NAME: render_cmakelists}
+
+
 def render_sources(params: Params) -> RenderedSources:
-    """All exported files as text (nothing written to `out_dir`), with the fingerprint."""
+    """All exported files but the README and the copied headers, as text (nothing written), with the fingerprint."""
     params = _check_params(params)
     functions = HFAController(params).functions
     missing = [name for name in FUNCTION_NAMES if name not in functions]
@@ -154,8 +191,9 @@ def render_sources(params: Params) -> RenderedSources:
         generated_h = (Path(tmp) / f"{GENERATED_NAME}.h").read_text(encoding="utf-8")
     body = _config_body(params)
     runtime = {name: _runtime_text(name) for name in RUNTIME_SOURCES}
+    build = {name: render() for name, render in _BUILD_FILES.items()}
     digest = hashlib.sha256()
-    for text in (generated_c, generated_h, body, *runtime.values()):
+    for text in (generated_c, generated_h, body, *runtime.values(), *build.values()):
         digest.update(text.encode("utf-8"))
         digest.update(b"\0")
     fingerprint_hex = digest.hexdigest()
@@ -164,7 +202,14 @@ def render_sources(params: Params) -> RenderedSources:
         f'#define HOPOPT_HFA_CONFIG_H\n#define HFA_FINGERPRINT "{fingerprint_hex}"\n',
         1,
     ) + "#endif /* HOPOPT_HFA_CONFIG_H */\n"
-    files = {f"{GENERATED_NAME}.c": generated_c, f"{GENERATED_NAME}.h": generated_h, CONFIG_NAME: config, **runtime}
+    files = {
+        f"{GENERATED_NAME}.c": generated_c,
+        f"{GENERATED_NAME}.h": generated_h,
+        CONFIG_NAME: config,
+        **runtime,
+        **build,
+        TOOLCHAIN_NAME: render_toolchain(),
+    }
     return RenderedSources(files=files, fingerprint=fingerprint_hex)
 
 
@@ -173,28 +218,69 @@ def fingerprint(params: Params) -> str:
     return render_sources(params).fingerprint
 
 
-def export_onboard(params: Params, out_dir) -> ExportResult:
-    """Write the generated C, the constants and the runtime sources for `params` into `out_dir` (created if needed)."""
+def _say(verbose: bool) -> Callable[[str], None]:
+    if not isinstance(verbose, bool):
+        raise TypeError(f"verbose must be a bool (got {type(verbose).__name__})")
+    return (lambda line: print(line, flush=True)) if verbose else (lambda line: None)
+
+
+def export_onboard(params: Params, out_dir, *, verbose: bool = False) -> ExportResult:
+    """Write the self-contained onboard folder for `params` into `out_dir` (created if needed; see the module docstring).
+
+    verbose: print a line to stdout (flushed) before each step. Existing
+    files of the same names are replaced (each whole); `third_party/` is
+    replaced as a whole; build outputs of an earlier build are left (build.sh
+    rebuilds every object).
+    """
     params = _check_params(params)
+    say = _say(verbose)
     if not isinstance(out_dir, (str, Path)):
         raise TypeError(f"out_dir must be a path (got {type(out_dir).__name__})")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"out_dir {str(out)!r} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    third_party = out / THIRD_PARTY
+    if (third_party.exists() or third_party.is_symlink()) and (third_party.is_symlink() or not third_party.is_dir()):
+        raise ValueError(f"{third_party} exists and is not a folder; remove it to export here")
+    say(f"generating the C code of the {len(FUNCTION_NAMES)} CasADi Functions of the HFA controller ...")
     rendered = render_sources(params)
-    written = []
-    for name, text in rendered.files.items():
-        path = out / name
-        path.write_text(text, encoding="utf-8")
-        written.append(path)
+    say("finding the ProxSuite and Eigen headers the runtime includes ...")
+    vendored = collect_headers({name: rendered.files[name] for name in RUNTIME_SOURCES})
+    out.mkdir(parents=True, exist_ok=True)
+    readme = render_readme(
+        params=params,
+        fingerprint=rendered.fingerprint,
+        runtime_header=rendered.files["hfa_runtime.hpp"],
+        proxsuite_version=vendored.proxsuite_version,
+        eigen_version=vendored.eigen_version,
+    )
+    texts = {**rendered.files, README_NAME: readme}
+    say(f"writing the sources, build.sh, CMakeLists.txt and README.md to {out} ...")
+    written = [write_text_atomically(out / name, text) for name, text in texts.items()]
+    say(
+        f"copying {len(vendored.headers)} headers (ProxSuite {vendored.proxsuite_version}, Eigen {vendored.eigen_version}, "
+        f"{vendored.n_bytes / 1e6:.1f} MB with their licenses) into {out / THIRD_PARTY} ..."
+    )
+    third_party = write_third_party(out, vendored)
     manifest = {
         "fingerprint": rendered.fingerprint,
         "functions": list(FUNCTION_NAMES),
-        "parameter_file": str(params.source_path),
+        "parameter_file": Path(params.source_path).name,
         "casadi_version": ca.__version__,
+        "proxsuite_version": vendored.proxsuite_version,
+        "eigen_version": vendored.eigen_version,
+        "files": sorted(texts),
+        "third_party_files": len(third_party),
     }
-    manifest_path = out / MANIFEST_NAME
-    manifest_path.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
-    written.append(manifest_path)
-    return ExportResult(out_dir=out, files=tuple(written), functions=FUNCTION_NAMES, fingerprint=rendered.fingerprint)
+    written.append(write_text_atomically(out / MANIFEST_NAME, json.dumps(manifest, indent=2) + "\n"))
+    n_bytes = sum(path.stat().st_size for path in (*written, *third_party))
+    return ExportResult(
+        out_dir=out,
+        files=tuple(written),
+        functions=FUNCTION_NAMES,
+        fingerprint=rendered.fingerprint,
+        third_party=third_party,
+        n_bytes=n_bytes,
+        proxsuite_version=vendored.proxsuite_version,
+        eigen_version=vendored.eigen_version,
+    )

@@ -13,8 +13,11 @@
   built from other sources is refused with ValueError), else in a per-user
   cache folder keyed by the sources' fingerprint (`$HOPOPT_CACHE_DIR`, else
   `$XDG_CACHE_HOME/hopopt`, else `~/.cache/hopopt`, then `codegen/<fingerprint>`),
-  so the first construction compiles for a few tens of seconds and later
-  ones load at once.
+  so the first construction compiles for a few tens of seconds (saying so
+  in one line to stderr: "compiling the onboard HFA library (first use,
+  cached in PATH) ...") and later ones load at once, silently. The cached
+  folder is a complete exported folder (`hopopt codegen` output, with
+  `hfa_replay`).
 
 The estimate crosses as `HFAInputs` with R row-major (`R[3 i + j] = R_ij`);
 `Command.h_des = None` crosses as 0 (the C side's "parameter default").
@@ -26,6 +29,7 @@ import ctypes
 import functools
 import os
 import shutil
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -36,7 +40,7 @@ import numpy as np
 from hopopt.codegen.build import LIBRARY_NAME, build_onboard
 from hopopt.codegen.export import export_onboard, fingerprint
 from hopopt.hfa.allocation import EPS_ABS, MAX_ITER
-from hopopt.hfa.controller import DIAGNOSTIC_KEYS, check_controller_options, check_timing
+from hopopt.hfa.controller import DIAGNOSTIC_KEYS, DIAGNOSTIC_UNITS, check_controller_options, check_timing
 from hopopt.interface import Actuation, Command, StateEstimate
 from hopopt.params import Params
 
@@ -74,6 +78,7 @@ FAULT_REASONS: dict[int, str] = {
     5: "non-finite intermediate result",
     6: "invalid command height",
     7: "time decreased",
+    8: "non-orthonormal attitude estimate",
 }
 
 _V3 = ctypes.c_double * 3
@@ -371,6 +376,11 @@ def _library_fingerprint(library: Path) -> str:
     return _load_library(library).hfa_fingerprint().decode()
 
 
+def _announce(line: str) -> None:
+    """One line to stderr before a wait of tens of seconds (stdout may carry a program's output)."""
+    print(line, file=sys.stderr, flush=True)
+
+
 def _ensure_library(params: Params, build_dir) -> Path:
     expected = fingerprint(params)
     if build_dir is not None:
@@ -379,6 +389,7 @@ def _ensure_library(params: Params, build_dir) -> Path:
         folder = Path(build_dir)
         library = folder / LIBRARY_NAME
         if not library.is_file():
+            _announce(f"compiling the onboard HFA library into {folder} (no {LIBRARY_NAME} there yet) ...")
             export_onboard(params, folder)
             build_onboard(folder)
         found = _library_fingerprint(library)
@@ -395,6 +406,7 @@ def _ensure_library(params: Params, build_dir) -> Path:
         # Build beside the final folder and rename it into place, so concurrent
         # first runs never load a half-written library.
         folder.parent.mkdir(parents=True, exist_ok=True)
+        _announce(f"compiling the onboard HFA library (first use, cached in {folder}) ...")
         staging = Path(tempfile.mkdtemp(prefix=f"{expected[:12]}.", dir=folder.parent))
         try:
             export_onboard(params, staging)
@@ -429,6 +441,8 @@ class OnboardHFAController:
     `thrusts` (3,) N and the diagnostics of `HFAController` (same keys;
     the times are the C++ step's own).
     """
+
+    diagnostic_units = DIAGNOSTIC_UNITS  # of the logged diagnostics (hopopt.sim.units)
 
     def __init__(
         self,
