@@ -98,7 +98,10 @@ Choices the paper leaves open (each repeated where it is coded):
   sets `polish_failed`. The warm start stays ProxSuite's own iterate.
 * **Solver failure.** A status other than solved, or a non-finite solution,
   falls back to f_xy = 0 (stance) or dt = 0 (rotors at T_base / 3); the
-  result says `fallback` and the next solve starts cold.
+  result says `fallback` and the next solve starts cold. QP data that are
+  not finite (an overflowed intermediate) are not handed to ProxSuite (it
+  iterated to max_iter on them, seconds per solve): that solve fails at once
+  (`solver_status` "NON_FINITE_DATA", 0 iterations).
 * **Activity flags.** A bound counts as active within `ACTIVE_TOLERANCE`.
 """
 
@@ -148,6 +151,7 @@ __all__ = [
     "POLISH_PRIMAL_TOLERANCE",
     "POLISH_DUAL_TOLERANCE",
     "POLISH_INDEPENDENCE_TOLERANCE",
+    "NON_FINITE_DATA",
 ]
 
 # A bound counts as active when the slack is below this (N for forces and
@@ -490,6 +494,10 @@ class _QPOutcome:
     polish_failed: bool  # solved, but the polish was rejected: x is ProxSuite's own solution
 
 
+# `solver_status` of a QP not handed to ProxSuite because its data were not finite (status FAILED).
+NON_FINITE_DATA = "NON_FINITE_DATA"
+
+
 class _DenseQP:
     """A ProxSuite dense QP allocated once: init on the first solve, then update + warm-started solve, then `polish_qp`."""
 
@@ -523,6 +531,11 @@ class _DenseQP:
         polish existed.
         """
         start = time.perf_counter()
+        if not (np.isfinite(H).all() and np.isfinite(g).all() and np.isfinite(C).all() and np.isfinite(l).all() and np.isfinite(u).all()):
+            # Non-finite data (inputs so large that an intermediate overflowed): ProxSuite
+            # would run to max_iter on it, for seconds; fail at once, as the onboard twin does.
+            self.initialized = False
+            return _QPOutcome(x=None, solver_status=NON_FINITE_DATA, iterations=0, time_us=(time.perf_counter() - start) * 1e6, polish_failed=False)
         warm = self.initialized
         if warm:
             self.qp.update(H=H, g=g, C=C, l=l, u=u)

@@ -21,14 +21,33 @@ controller's own warm-started ProxSuite workspaces, so the generated onboard
 code is the same math. Choices the paper leaves open are documented in
 `hfa.planner` and `hfa.allocation`; those made here:
 
-* **Fault path.** A non-finite `t`, estimate or command velocity (or, as a
-  last guard, a non-finite intermediate) gives the safe actuation: zero hip
+* **Fault path.** An invalid input gives the safe actuation: zero hip
   torques and the baseline thrust T_base / 3 per rotor (zero with the
   propellers disabled), `fault = 1` and a reason in the diagnostics, and one
-  `RuntimeWarning` per controller. The phase machine is frozen meanwhile.
+  `RuntimeWarning` per controller. Invalid, in the order checked (reason in
+  brackets): a non-finite `t` ("non-finite time"), a non-finite estimate
+  field ("non-finite state estimate"), a non-finite command velocity
+  ("non-finite command velocity"), an attitude `R` that is not a rotation,
+  max_ij |(R^T R - I)_ij| > `ORTHONORMAL_TOLERANCE` (1e-4) or det R <= 0
+  ("non-orthonormal attitude estimate": a corrupted estimate is not
+  projected onto SO(3), it is refused, like a NaN; 1e-4 admits a float32
+  estimator's rounding), hip angles whose leg kinematics is undefined or
+  singular, a Jacobian entry above `JACOBIAN_LIMIT` (1e6 m/rad) or not
+  finite ("non-finite leg kinematics": encoder angles that do not assemble
+  the 3-RSR leg give the clamped forward kinematics' singular Jacobian,
+  |J| >= 1e14 m/rad; assembled configurations exceed the limit only within
+  a few nanoradians of the singular boundary), and, as a last guard, any
+  non-finite number among the commands and the diagnostics ("non-finite
+  intermediate result": finite inputs so large that a product overflows,
+  e.g. |v_z| > 1e154 m/s makes E_sys infinite). The input checks come
+  before the phase machine, which is then left untouched; the onboard twin
+  makes the same checks in the same order (`fault_code` 1, 2, 3, 8, 4, 5)
+  and, after the command velocity, also refuses a negative or non-finite
+  h_des (6; `Command` raises ValueError for it here).
 * **Held targets.** In stance `p_foot_des` and `q_des` report the last
   flight target (the one the foot touched down with); before the first
-  flight they are the vertical foot (0, 0, -l0).
+  flight they are the vertical foot (0, 0, -l0). A faulted tick leaves them
+  unchanged (its diagnostics report the held ones).
 * **No-assist mode.** With `propellers_enabled=False` (the paper's slope
   comparison) the thrust commands are zero, the rotor QP is not run
   (status DISABLED) and `tau_res` is reported but not applied.
@@ -75,7 +94,7 @@ from hopopt.interface import Actuation, Command, StateEstimate
 from hopopt.params import Params
 from hopopt.timing import ComputeTiming, load_timing
 
-__all__ = ["HFAController", "DIAGNOSTIC_KEYS"]
+__all__ = ["HFAController", "DIAGNOSTIC_KEYS", "DIAGNOSTIC_UNITS", "ORTHONORMAL_TOLERANCE", "JACOBIAN_LIMIT"]
 
 DIAGNOSTIC_KEYS: tuple[str, ...] = (
     "phase",  # int, 0 flight, 1 stance
@@ -116,6 +135,42 @@ DIAGNOSTIC_KEYS: tuple[str, ...] = (
     "wall_step_time_us",  # us, wall time of step() up to the diagnostics
     "polish_failed",  # int, a solved QP's polish was rejected: ProxSuite's own solution was used
 )
+
+# Units of the diagnostics as logged (`hopopt.sim.units`): flags are 0/1, codes are QPStatus / phase / reason codes.
+DIAGNOSTIC_UNITS: dict[str, str] = {
+    "phase": "code", "time_in_phase": "s", "touchdown": "flag", "liftoff": "flag", "leg_length": "m", "p_z": "m",
+    "E_sys": "J", "f_cz_des": "N", "f_cz_cmd": "N", "f_c_cmd": "N", "tau_des": "N m", "tau_b_des": "N m",
+    "e_R": "rad", "tau_leg_alloc": "N m", "tau_res": "N m", "tau_rotor": "N m", "p_foot": "m", "p_foot_des": "m",
+    "q_des": "rad", "foot_target_shrink": "1", "stance_qp_status": "code", "stance_qp_iterations": "count",
+    "propeller_qp_status": "code", "propeller_qp_iterations": "count", "torque_bound_active": "flag",
+    "friction_bound_active": "flag", "thrust_bound_active": "flag", "moment_saturated": "flag",
+    "f_cz_scaled": "flag", "fault": "flag", "fault_reason": "code", "fallback": "flag", "wall_solve_time_us": "us",
+    "wall_stance_qp_time_us": "us", "wall_propeller_qp_time_us": "us", "wall_step_time_us": "us",
+    "polish_failed": "flag",
+}  # fmt: skip
+
+
+# Attitude estimates: the largest |(R^T R - I)_ij| accepted (and det R > 0); see "Fault path".
+ORTHONORMAL_TOLERANCE = 1e-4
+# Leg kinematics: the largest |J_ij| (m/rad) accepted; see "Fault path".
+JACOBIAN_LIMIT = 1e6
+
+
+def _is_rotation(R: np.ndarray) -> bool:
+    """R (3, 3) is a rotation to `ORTHONORMAL_TOLERANCE`: every |(R^T R - I)_ij| within it and det R > 0.
+
+    Python floats in the operation order of hfa_runtime.cpp's `is_rotation`
+    (the same IEEE double arithmetic: the same decision); NaN or an overflow
+    to inf fails.
+    """
+    r = R.ravel().tolist()  # row-major
+    for i in range(3):
+        for j in range(i, 3):
+            g = r[i] * r[j] + r[3 + i] * r[3 + j] + r[6 + i] * r[6 + j] - (1.0 if i == j else 0.0)
+            if not abs(g) <= ORTHONORMAL_TOLERANCE:
+                return False
+    det = r[0] * (r[4] * r[8] - r[5] * r[7]) - r[1] * (r[3] * r[8] - r[5] * r[6]) + r[2] * (r[3] * r[7] - r[4] * r[6])
+    return det > 0.0
 
 
 def _estimate_is_finite(estimate: StateEstimate) -> bool:
@@ -175,6 +230,8 @@ class HFAController:
     `step(t, estimate, command) -> Actuation` with `tau_m` (3,) N m, `thrusts`
     (3,) N and the diagnostics described in the module docstring.
     """
+
+    diagnostic_units = DIAGNOSTIC_UNITS  # of the logged diagnostics (hopopt.sim.units)
 
     def __init__(
         self,
@@ -270,13 +327,16 @@ class HFAController:
             return self._fault(t, "non-finite state estimate", start)
         if not np.isfinite(command.v_xy_des).all():
             return self._fault(t, "non-finite command velocity", start)
+        if not _is_rotation(estimate.R):
+            return self._fault(t, "non-orthonormal attitude estimate", start)
         if self._needs_reset:
             self.reset(estimate)
 
         R, q = estimate.R, estimate.q
         p_foot, J, leg_length, r_c, p_z = self._leg_state(q, R)
         leg_length = float(leg_length)
-        if not (math.isfinite(leg_length) and np.isfinite(J).all()):
+        # (the bound also fails for NaN and inf)
+        if not (math.isfinite(leg_length) and float(np.max(np.abs(J))) <= JACOBIAN_LIMIT):
             return self._fault(t, "non-finite leg kinematics", start)
         update = self.phase_machine.update(t, leg_length)
         stance = update.phase == Phase.STANCE
@@ -298,14 +358,14 @@ class HFAController:
             fallback = leg.fallback
             polish_failed = leg.polish_failed
             shrink = 1.0
+            p_foot_des, q_des = self._p_foot_des, self._q_des  # held
         else:
             p_z, E_sys, f_cz_des, f_cz_cmd, f_cz_scaled = 0.0, 0.0, 0.0, 0.0, False
             torque_active = friction_active = False
             foot = self._foot(estimate.v[0:2], command.v_xy_des, R)
-            self._p_foot_des = foot[3].copy()
-            self._q_des = foot[5].copy()
+            p_foot_des, q_des = foot[3].copy(), foot[5].copy()  # held from here on once this tick passes the guard
             shrink = float(foot[4])
-            tau_m = self._joint_pd(self._q_des, q, estimate.qd)[0].copy()
+            tau_m = self._joint_pd(q_des, q, estimate.qd)[0].copy()
             torque_active = bool(np.max(np.abs(tau_m)) >= self.params.robot.limits.tau_max)
             f_c = self._zeros.copy()
             tau_leg_alloc = self._zeros.copy()
@@ -323,8 +383,13 @@ class HFAController:
             thrusts, tau_rotor = np.zeros(3), np.zeros(3)
             propeller_status, propeller_iterations, thrust_active = QPStatus.DISABLED, 0, False
 
-        if not (np.isfinite(tau_m).all() and np.isfinite(thrusts).all() and np.isfinite(tau_des).all()):
+        # The last guard covers every number sent or reported (finite inputs so large that a
+        # product overflows); the held targets change only on a tick that passes it.
+        scalars = (leg_length, p_z, E_sys, f_cz_des, f_cz_cmd, shrink, update.time_in_phase)
+        vectors = (tau_m, thrusts, tau_des, tau_b_des, e_R, f_c, tau_leg_alloc, tau_res, tau_rotor, p_foot, p_foot_des, q_des)
+        if not (all(math.isfinite(x) for x in scalars) and np.isfinite(np.concatenate(vectors)).all()):
             return self._fault(t, "non-finite intermediate result", start)
+        self._p_foot_des, self._q_des = p_foot_des, q_des
 
         diagnostics = {
             "phase": int(update.phase),

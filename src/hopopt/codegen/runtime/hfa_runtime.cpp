@@ -436,6 +436,14 @@ struct DenseQP {
     const pq::dense::MatRef<double> H_ref(H), C_ref(C);
     const pq::dense::VecRef<double> g_ref(g), l_ref(l), u_ref(u);
     polish_failed = false;
+    if (!(all_finite(H.data(), n * n) && all_finite(g.data(), n) && all_finite(C.data(), n_in * n) &&
+          all_finite(l.data(), n_in) && all_finite(u.data(), n_in))) {
+      // Non-finite data (an overflowed intermediate): ProxSuite would run to
+      // max_iter on it, for seconds; fail at once, as in Python.
+      *iterations = 0;
+      initialized = false;
+      return false;
+    }
     const bool warm = initialized;
     if (warm) {
       // The Python controller calls update(H=, g=, C=, l=, u=). ProxSuite's
@@ -600,6 +608,32 @@ struct ArenaScope {
   ArenaScope& operator=(const ArenaScope&) = delete;
 };
 
+// HFAController's ORTHONORMAL_TOLERANCE and JACOBIAN_LIMIT (hopopt/hfa/controller.py, "Fault path").
+constexpr double kOrthonormalTolerance = 1e-4;
+constexpr double kJacobianLimit = 1e6;  // m/rad
+
+// _is_rotation: every |(R^T R - I)_ij| (i <= j) within the tolerance and
+// det R > 0, in the Python code's operation order (the same decision); NaN
+// and overflow fail. R row-major.
+bool is_rotation(const double* r) {
+  for (int i = 0; i < 3; ++i) {
+    for (int j = i; j < 3; ++j) {
+      const double g = r[i] * r[j] + r[3 + i] * r[3 + j] + r[6 + i] * r[6 + j] - (i == j ? 1.0 : 0.0);
+      if (!(std::fabs(g) <= kOrthonormalTolerance)) return false;
+    }
+  }
+  const double det = r[0] * (r[4] * r[8] - r[5] * r[7]) - r[1] * (r[3] * r[8] - r[5] * r[6]) + r[2] * (r[3] * r[7] - r[4] * r[6]);
+  return det > 0.0;
+}
+
+// Every |x_i| <= limit (false for NaN and inf).
+bool all_bounded(const double* x, int n, double limit) {
+  for (int i = 0; i < n; ++i) {
+    if (!(std::fabs(x[i]) <= limit)) return false;
+  }
+  return true;
+}
+
 bool estimate_is_finite(const hfa_inputs_t* in) {
   return all_finite(in->p, 3) && all_finite(in->v, 3) && all_finite(in->R, 9) && all_finite(in->omega, 3) &&
          all_finite(in->q, 3) && all_finite(in->qd, 3);
@@ -687,12 +721,14 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
   // height is what Command rejects with ValueError, here a fault.
   if (!(in->h_des == 0.0 || (std::isfinite(in->h_des) && in->h_des > 0.0)))
     return fault(ws, out, t, HFA_FAULT_COMMAND_HEIGHT, start, HFA_FAULT);
+  if (!is_rotation(in->R)) return fault(ws, out, t, HFA_FAULT_ATTITUDE, start, HFA_FAULT);
   if (ws->needs_reset) reset_workspace(ws, in);
 
   // 1. kinematic feedback
   ws->load_R(in->R);
   ws->leg_state(in->q);
-  if (!(std::isfinite(ws->leg_length) && all_finite(ws->J, 9)))
+  // Undefined or singular: encoder angles that do not assemble the leg give |J| >= 1e14 m/rad.
+  if (!(std::isfinite(ws->leg_length) && all_bounded(ws->J, 9, kJacobianLimit)))
     return fault(ws, out, t, HFA_FAULT_LEG_KINEMATICS, start, HFA_FAULT);
 
   // 2. phase machine (PhaseMachine.update)
@@ -724,6 +760,8 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
   const double* f_c;
   const double* tau_leg_alloc;
   const double* tau_res;
+  const double* p_foot_des = ws->p_foot_des;  // held in stance; the new target in flight
+  const double* q_des = ws->q_des;
 
   if (stance) {
     // 4a. vertical push, leg-first force QP, hip torques, residual
@@ -769,10 +807,11 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
     ws->call(hfa_foot_target, {&in->v[0], in->v_xy_des, ws->R_cm},
              {ws->r_td_xy, ws->r_td_xy_clipped, ws->p_foot_des_paper, ws->foot_p_des, &ws->shrink, ws->foot_q_des,
               &ws->reach_margin});
-    copy3(ws->p_foot_des, ws->foot_p_des);
-    copy3(ws->q_des, ws->foot_q_des);
+    // held from here on once this tick passes the guard below
+    p_foot_des = ws->foot_p_des;
+    q_des = ws->foot_q_des;
     shrink = ws->shrink;
-    ws->call(hfa_flight_joint_pd, {ws->q_des, in->q, in->qd}, {ws->tau_m});
+    ws->call(hfa_flight_joint_pd, {q_des, in->q, in->qd}, {ws->tau_m});
     const double largest = std::max(std::fabs(ws->tau_m[0]), std::max(std::fabs(ws->tau_m[1]), std::fabs(ws->tau_m[2])));
     torque_active = largest >= HFA_TAU_MAX;
     tau_m = ws->tau_m;
@@ -811,8 +850,16 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
     tau_rotor = ws->tau_rotor;
   }
 
-  if (!(all_finite(tau_m, 3) && all_finite(thrusts, 3) && all_finite(ws->tau_des, 3)))
+  // The last guard covers every number sent or reported (finite inputs so large that a
+  // product overflows); the held targets change only on a tick that passes it.
+  const double scalars[] = {ws->leg_length, p_z, E_sys, f_cz_des, f_cz_cmd, shrink, time_in_phase};
+  if (!(all_finite(scalars, 7) && all_finite(tau_m, 3) && all_finite(thrusts, 3) && all_finite(ws->tau_des, 3) &&
+        all_finite(ws->tau_b_des, 3) && all_finite(ws->e_R, 3) && all_finite(f_c, 3) && all_finite(tau_leg_alloc, 3) &&
+        all_finite(tau_res, 3) && all_finite(tau_rotor, 3) && all_finite(ws->p_foot, 3) && all_finite(p_foot_des, 3) &&
+        all_finite(q_des, 3)))
     return fault(ws, out, t, HFA_FAULT_INTERMEDIATE, start, HFA_FAULT);
+  copy3(ws->p_foot_des, p_foot_des);
+  copy3(ws->q_des, q_des);
 
   copy3(out->tau_m, tau_m);
   copy3(out->thrusts, thrusts);
@@ -987,6 +1034,7 @@ HFA_API const char* hfa_fault_reason(int fault_code) {
     case HFA_FAULT_INTERMEDIATE: return "non-finite intermediate result";
     case HFA_FAULT_COMMAND_HEIGHT: return "invalid command height";
     case HFA_FAULT_TIME_DECREASED: return "time decreased";
+    case HFA_FAULT_ATTITUDE: return "non-orthonormal attitude estimate";
     default: return "unknown";
   }
 }

@@ -30,20 +30,20 @@
  *   hfa_arena.h/.cpp    the preallocated allocation arena of hfa_step (see below)
  *   hfa_replay.cpp      optional test driver: replays recorded inputs, counts
  *                       heap allocations and times hfa_step (not needed onboard)
- *   build.sh            the exact compile commands used (after a build)
+ *   build.sh, CMakeLists.txt  the build (relative paths; one list of steps
+ *                       written both ways), cmake/ a cross toolchain example
+ *   third_party/        the ProxSuite and Eigen headers the runtime includes,
+ *                       with their licenses
+ *   README.md           the C API with units, frames and byte offsets, and
+ *                       the replay record format
  *
- * Build (what `hopopt codegen` runs and writes to build.sh; PROXSUITE_INC is
- * the `include` folder of the proxsuite pip wheel's cmeel.prefix, EIGEN_INC
- * the `include/eigen3` folder of the casadi wheel -- `hopopt codegen` finds
- * and prints both):
- *
- *   gcc -std=c99 -O2 -fPIC -ffp-contract=off -c hfa_generated.c -o hfa_generated.o
- *   g++ -std=c++17 -O2 -fPIC -ffp-contract=off -DNDEBUG -fvisibility=hidden \
- *       -I. -isystem $PROXSUITE_INC -isystem $EIGEN_INC -c hfa_runtime.cpp -o hfa_runtime_raw.o
- *   objcopy --redefine-sym malloc=hfa_rt_malloc --redefine-sym free=hfa_rt_free ... \
- *       hfa_runtime_raw.o hfa_runtime.o            (full list in build.sh)
- *   g++ -std=c++17 -O2 -fPIC -fvisibility=hidden -c hfa_arena.cpp -o hfa_arena.o
- *   g++ -shared -o libhfa_onboard.so hfa_runtime.o hfa_arena.o hfa_generated.o -lm
+ * Build, in this folder and without Python: `sh build.sh` (CC, CXX, OBJCOPY
+ * or CROSS_COMPILE=aarch64-linux-gnu- select the tools) or
+ * `cmake -S . -B build && cmake --build build`. The steps: the generated C
+ * with -std=c99, the runtime with -std=c++17 -DNDEBUG -fvisibility=hidden
+ * against third_party/, objcopy renaming the runtime's malloc/free to the
+ * arena's (hfa_rt_malloc / hfa_rt_free), the arena, and the shared library;
+ * every step with -O2 -fPIC -ffp-contract=off.
  *
  * For a firmware image, compile the same sources into it instead of the
  * shared library (keep the objcopy step, or give ProxSuite a real-time
@@ -78,10 +78,20 @@
  * Return codes of hfa_step:
  *   HFA_OK     normal tick;
  *   HFA_FAULT  the safe actuation was sent (zero hip torques, T_base/3 per
- *              rotor, zero with the propellers disabled) because an input or
- *              an intermediate was not finite (or h_des was negative); as
- *              in Python, an input fault leaves the phase machine and the
- *              QP warm starts untouched;
+ *              rotor, zero with the propellers disabled) because an input
+ *              was invalid or an intermediate was not finite. Checked in
+ *              this order (fault_code): t not finite (TIME); a field of the
+ *              estimate not finite (ESTIMATE); v_xy_des not finite
+ *              (COMMAND); h_des negative or not finite (COMMAND_HEIGHT); R
+ *              not a rotation: some |(R^T R - I)_ij| > 1e-4 or det R <= 0
+ *              (ATTITUDE; refused, not projected); the leg kinematics of q
+ *              not finite or singular, some |J_ij| > 1e6 m/rad: q does not
+ *              assemble the 3-RSR leg (LEG_KINEMATICS); a non-finite
+ *              intermediate, finite inputs so large that a product
+ *              overflows (INTERMEDIATE). Exactly the Python controller's
+ *              checks ("Fault path" in hopopt/hfa/controller.py). As in
+ *              Python, an input fault (all but INTERMEDIATE) leaves the
+ *              phase machine and the QP warm starts untouched;
  *   < 0        API misuse (HFA_ERROR_*): null pointer, time going backwards
  *              (the Python controller raises ValueError there). out, if not
  *              NULL, still holds the safe actuation; the state is unchanged.
@@ -144,6 +154,7 @@ extern "C" {
 #define HFA_FAULT_INTERMEDIATE 5          /* "non-finite intermediate result" */
 #define HFA_FAULT_COMMAND_HEIGHT 6        /* "invalid command height" (Python rejects it in Command) */
 #define HFA_FAULT_TIME_DECREASED 7        /* "time decreased" (Python raises ValueError) */
+#define HFA_FAULT_ATTITUDE 8              /* "non-orthonormal attitude estimate" */
 
 /* QP status values (hopopt.hfa.QPStatus). */
 #define HFA_QP_SOLVED 0
