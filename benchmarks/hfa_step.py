@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from hopopt import params as hopopt_params
+from hopopt.benchmarking import header_line, machine_block
 from hopopt.codegen import OnboardHFA, OnboardHFAController
 from hopopt.codegen.onboard import inputs_record, write_inputs_file
 from hopopt.hfa import HFAController, Phase, QPStatus
@@ -121,9 +122,9 @@ def run_onboard(params, trace, command, n_warm: int, build_dir) -> dict:
             inside_us.append(out.wall_step_time_us)
             call_us.append(elapsed)
             if out.stance_qp_status in ran:
-                stance_us.append(out.stance_qp_time_us)
+                stance_us.append(out.wall_stance_qp_time_us)
             if out.propeller_qp_status in ran:
-                propeller_us.append(out.propeller_qp_time_us)
+                propeller_us.append(out.wall_propeller_qp_time_us)
     replay = controller.library_path.parent / "hfa_replay"
     replay_stats = _replay_stats(replay, records[n_warm:]) if replay.is_file() else {"median": None, "p99": None, "n": 0}
     memory = onboard.memory_stats()
@@ -160,9 +161,9 @@ def run(duration: float, warmup: float, onboard: bool = True, build_dir=None) ->
         if d["phase"] == Phase.STANCE:
             stance_statuses.append(d["stance_qp_status"])
         if d["stance_qp_status"] in (QPStatus.SOLVED, QPStatus.FAILED):
-            stance_qp_us.append(d["stance_qp_time_us"])
+            stance_qp_us.append(d["wall_stance_qp_time_us"])
         if d["propeller_qp_status"] in (QPStatus.SOLVED, QPStatus.FAILED):
-            propeller_qp_us.append(d["propeller_qp_time_us"])
+            propeller_qp_us.append(d["wall_propeller_qp_time_us"])
     stance_statuses = np.array(stance_statuses)
     onboard_results = run_onboard(params, trace, command, n_warm, build_dir) if onboard else {}
     return {
@@ -205,6 +206,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if not (args.duration > 0 and args.warmup >= 0):
         parser.error("--duration must be positive and --warmup non-negative")
+    machine = machine_block()  # before the run: the load it starts under, the calibration of this machine
     results = run(args.duration, args.warmup, onboard=not args.no_onboard, build_dir=args.build_dir)
     rows = [
         ("python step (all ticks)", results["python_step_us"]),
@@ -213,6 +215,7 @@ def main(argv=None) -> int:
         ("stance QP update+solve", results["stance_qp_us"]),
         ("propeller QP update+solve", results["propeller_qp_us"]),
     ]
+    print(header_line(machine))
     print(f"{'quantity':<28}{'median us':>12}{'p99 us':>12}{'n':>8}")
     for name, row in rows:
         median = "-" if row["median"] is None else f"{row['median']:.1f}"
@@ -240,6 +243,7 @@ def main(argv=None) -> int:
         public = {key: results[key] for key in keys}
         public = {k: (None if v is None else {"median": v["median"], "p99": v["p99"]}) for k, v in public.items()}
         public["meta"] = meta
+        public["machine"] = machine
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(public, indent=2) + "\n")
         print(f"wrote {args.json}")

@@ -36,13 +36,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
-import platform  # noqa: E402
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from hopopt import params as hopopt_params  # noqa: E402
+from hopopt.benchmarking import header_line, machine_block  # noqa: E402
 from hopopt.mpc import make_controller  # noqa: E402
 from hopopt.mpc.settings import load_settings, with_overrides  # noqa: E402
 from hopopt.sim import simulate
@@ -116,11 +116,11 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [k for k in keys if k not in VARIANTS]
     if unknown:
         parser.error(f"unknown variant(s) {unknown}; choose from {list(VARIANTS)}")
+    machine = machine_block()  # before the runs: the load they start under, the calibration of this machine
     params = hopopt_params.load()
     settings = with_overrides(load_settings(), {"loop.solve_deadline_ms": math.inf})
     sch = settings.schedule
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
-          f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
+    print(f"{header_line(machine)}; OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
     print(f"grid: {sch.stance_steps} steps per stance, {sch.flight_steps} per flight (split at the apex); "
           f"N = {settings.horizon_steps(1)} from stance (S-F-S), {settings.horizon_steps(0)} from flight (F-S-F); "
           f"solves at {settings.loop.solve_rate_hz:g} Hz in a {settings.loop.rate_hz:g} Hz loop")
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         path = Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(results, indent=2) + "\n")
+        path.write_text(json.dumps({**results, "machine": machine}, indent=2) + "\n")
         print(f"wrote {path}")
     return 0
 

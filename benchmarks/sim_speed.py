@@ -24,6 +24,7 @@ import numpy as np
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+from hopopt.benchmarking import header_line, machine_block  # noqa: E402
 from hopopt.params import load  # noqa: E402
 from hopopt.sim import simulate  # noqa: E402
 
@@ -72,12 +73,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.runs < 1:
         parser.error("--runs must be at least 1")
+    machine = machine_block()  # before the runs: the load they start under, the calibration of this machine
     params = load()
     results = {}
     for kind in args.only or list(TARGETS):
         results[kind] = measure(kind, args.scenario, args.runs, params, args.duration)
     header = f"{'configuration':<14} {'controller':<18} {'RTF median':>10} {'target':>7} {'runs':>22} {'simulated s':>12} {'ctrl us':>8}  note"
     print(f"# {args.scenario}, {args.runs} runs each, {platform.processor() or platform.machine()}, {os.cpu_count()} cpus")
+    print(header_line(machine))
     print(header)
     print("-" * len(header))
     for kind, r in results.items():
@@ -98,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
             "machine": platform.platform(),
             "cpus": os.cpu_count(),
         }
+        payload["machine"] = machine
         with open(args.json, "w") as stream:
             json.dump(payload, stream, indent=2)
             stream.write("\n")

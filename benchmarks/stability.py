@@ -21,12 +21,12 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 
 from hopopt.analysis.stability.maps import parameter_map, parse_axis  # noqa: E402
 from hopopt.analysis.stability.floquet import analyse_orbit  # noqa: E402
+from hopopt.benchmarking import header_line, machine_block  # noqa: E402
 from hopopt.experiment import ControllerFactory  # noqa: E402
 from hopopt.fileio import write_json_atomically  # noqa: E402
 from hopopt.params import load  # noqa: E402
@@ -49,7 +49,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     params = load()
     factory = ControllerFactory("hfa")
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
+    machine = machine_block()  # before the runs: the load they start under, the calibration of this machine
+    print(header_line(machine))
 
     fd_s, fd_all = _median_time(lambda: analyse_orbit(params, factory, method="fd"), args.repeats)
     try:
@@ -89,8 +90,7 @@ def main(argv=None) -> int:
         "analytic_speedup": None if analytic_s is None else fd_s / analytic_s,
         "jacobian_fd_s": jac_fd_s, "jacobian_analytic_s": jac_an_s, "jacobian_speedup": jac_fd_s / jac_an_s,
         "map_12x12_s": map_s, "map_size": n, "map_workers": os.cpu_count(),
-        "machine": {"processor": platform.processor(), "machine": platform.machine(), "cores": os.cpu_count(),
-                    "python": platform.python_version()},
+        "machine": machine,  # was {processor, machine, cores, python}: cpu_model, arch, logical_cores, python now
     }  # fmt: skip
     if args.json:
         write_json_atomically(args.json, results)

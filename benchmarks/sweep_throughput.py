@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+from hopopt.benchmarking import header_line, machine_block  # noqa: E402
 from hopopt.fileio import write_json_atomically  # noqa: E402
 from hopopt.sweep import run_sweep, spec_from_dict  # noqa: E402
 
@@ -140,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be at least 1")
+    machine = machine_block()  # before the runs: the load they start under, the calibration of this machine
     points = spec_from_dict(SPEC).points()
     n = len(points)
     # Interleaved, so that a slow spell of a shared machine does not land on one configuration only.
@@ -172,12 +174,14 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_loop_s": cpu_loop,
         "cpu_sweep_1_worker_s": cpu_one,
         "targets": TARGETS,
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus",
+        "machine": machine,  # was the string "<processor>, <n> cpus": cpu_model and logical_cores now
         "repeats": args.repeats,
         "load_average_1min_before_after": [load_before[0], os.getloadavg()[0]],  # > 0.5: someone else shares the cores
         "timings_s": {k: [{"wall": t.wall, "cpu": t.cpu} for t in v] for k, v in timings.items()},
     }
-    print(f"# sweep throughput: {n} runs of {SPEC['duration_s']} s (HFA, SRB, realistic sensing), {results['machine']}, best of {args.repeats}")
+    print(f"# sweep throughput: {n} runs of {SPEC['duration_s']} s (HFA, SRB, realistic sensing), "
+          f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, best of {args.repeats}")
+    print(header_line(machine))
     print(f"{'configuration':<22} {'wall s':>8} {'runs/min':>9}")
     print(f"{'simulate loop':<22} {loop:8.2f} {results['runs_per_min_loop']:9.1f}")
     print(f"{'sweep, 1 worker':<22} {one:8.2f} {results['runs_per_min_1']:9.1f}")
