@@ -32,7 +32,7 @@ def sample_workspace(leg: Leg3RSR, n: int, seed: int = 0) -> np.ndarray:
 
 def test_nominal_configuration_matches_design(leg):
     q = leg.ik([0, 0, -leg.l0])
-    # All chains identical at the symmetric pose, about 33 deg below horizontal (DESIGN.md).
+    # All chains identical at the symmetric pose, about 33 deg below horizontal (the assumed link lengths of configs/pro_omega2.toml).
     np.testing.assert_allclose(q, q[0], atol=1e-14)
     assert 30 < np.degrees(q[0]) < 36
     knees = leg.knees(q)
@@ -91,7 +91,7 @@ def test_torques_are_jacobian_transpose_and_do_virtual_work(leg, f, index):
 
 
 def test_force_capacity_covers_touchdown_demand(leg):
-    # DESIGN.md: about 390 N at l0, enough for the roughly 260-290 N the vertical law asks at touchdown.
+    # The assumed leg geometry gives about 390 N at l0, enough for the roughly 260-290 N the vertical law asks at touchdown.
     for length in np.linspace(leg.l0 - 0.07, leg.l0, 8):
         assert leg.vertical_force_capacity([0, 0, -length]) > 290.0
 

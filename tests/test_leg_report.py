@@ -18,7 +18,7 @@ def report(params, tmp_path_factory):
 
 
 def test_capacity_covers_touchdown_demand(report, params):
-    # Paper/DESIGN: the leg must hold the roughly 260-290 N the vertical law asks at touchdown.
+    # Paper and the assumed leg geometry: the leg must hold the roughly 260-290 N the vertical law asks at touchdown.
     assert 250 < report.touchdown_force_demand_N < 320
     assert report.min_force_capacity_N > report.touchdown_force_demand_N
 

@@ -1,4 +1,4 @@
-"""The controller interface shared by controllers and the simulator (DESIGN.md, "Controllers").
+"""The controller interface shared by controllers and the simulator (README, "Layout" and "Conventions").
 
 Controllers (`hopopt.hfa`, `hopopt.mpc`) and the simulator (`hopopt.sim`) both
 import this module and never each other. Frames and units: world W z-up, body

@@ -2,7 +2,7 @@
 
 Each operation is a named CasADi `Function` (SX, C-exportable) built once at
 import, with a numpy call beside it (`hat`, `exp`, ... take and return numpy
-arrays). Conventions (DESIGN.md): `R` maps body vectors to world, roll/pitch/yaw
+arrays). Conventions (README, "Conventions"): `R` maps body vectors to world, roll/pitch/yaw
 are ZYX (`R = Rz(yaw) Ry(pitch) Rx(roll)`), angles in rad.
 """
 

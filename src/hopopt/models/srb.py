@@ -1,6 +1,6 @@
 """Single-rigid-body (SRB) model: the wrench map `eq:srb_wrench`, Newton-Euler `eq:srb_trans` / `eq:srb_rot`.
 
-State (DESIGN.md conventions): CoM position `p` (3,) m and velocity `v` (3,)
+State (README, "Conventions"): CoM position `p` (3,) m and velocity `v` (3,)
 m/s in the world frame W (z up), orientation `R` (3, 3) mapping body B to W,
 body angular velocity `omega` (3,) rad/s in B. Inputs: ground reaction force
 on the body `f_c` (3,) N in W, rotor thrusts `t` (3,) N (each along
