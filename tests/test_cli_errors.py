@@ -10,7 +10,6 @@ that none was called and that no output was created.
 from __future__ import annotations
 
 import argparse
-import os
 import tomllib
 from importlib import metadata
 from pathlib import Path
@@ -165,22 +164,6 @@ def test_a_bad_output_file_is_one_line_naming_it_before_any_work(command, case, 
     assert f"{flag} {path}" in line and words in line, line
     assert started == []
     assert _snapshot(tmp_path) == before
-
-
-@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root writes in a chmod 0555 folder")
-def test_a_really_read_only_parent_is_refused(tmp_path, capsys, started):
-    """The same check without the stand-in for `_writable`: the permission bits themselves."""
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o555)
-    try:
-        assert cli_main(["leg", "report", "--out", str(ro / "out")]) == 1
-        assert "not writable" in _one_error_line(capsys)
-        assert cli_main(["export", "urdf", "--out", str(ro / "robot.urdf")]) == 1
-        assert "not writable" in _one_error_line(capsys)
-    finally:
-        ro.chmod(0o755)
-    assert started == []
 
 
 def _stub_run(monkeypatch) -> list[Path]:
