@@ -192,24 +192,48 @@ def test_every_signal_has_a_unit_and_angles_are_radians(params, tmp_path):
 
 
 _PEAK_RSS = """
-import resource, sys
+import os, sys
 from hopopt.experiment import make_controller
 from hopopt.params import load
 from hopopt.sim import simulate
+
+def rss():
+    with open("/proc/self/statm") as stream:
+        return int(stream.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+class Sampled:  # the controller unchanged, plus the resident memory every 200 ticks
+    def __init__(self, inner):
+        self.inner, self.rate_hz, self.timing, self.k, self.samples = inner, inner.rate_hz, inner.timing, 0, []
+    def reset(self, estimate):
+        self.inner.reset(estimate)
+    def step(self, t, estimate, command):
+        if self.k % 200 == 0:
+            self.samples.append(rss())
+        self.k += 1
+        return self.inner.step(t, estimate, command)
+
 params = load()
-controller = make_controller("hfa-onboard", params)
+controller = Sampled(make_controller("hfa-onboard", params))
 simulate(params, "indoor", controller, duration=0.2, progress=False)  # imports, compiled functions, first buffers
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+controller.samples.clear()
+start = rss()
 result = simulate(params, "indoor", controller, duration=float(sys.argv[1]), progress=False, log_every=int(sys.argv[2]))
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(len(result.log), (after - before) * 1024)
+peak = max(controller.samples + [rss()])  # during the loop, and with the finished log held
+print(len(result.log), peak - start)
 """
 
 
-def _peak_rss_growth(duration, log_every):
-    """(rows kept, growth of the peak resident memory in bytes) of one run in a fresh process."""
+def _peak_rss_growth(duration, log_every, extra_env=None):
+    """(rows kept, largest growth of the resident memory in bytes, sampled during the run and after it) in a fresh process.
+
+    Sampled from /proc/self/statm, not the process's lifetime peak, so the
+    first-use compilation of the warm-up run does not mask the run's own growth.
+    """
+    # A fixed mmap threshold: glibc otherwise raises it after the warm-up frees large blocks, and the
+    # run's arrays then reuse resident heap pages instead of showing up as growth.
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "131072", **(extra_env or {})}
     done = subprocess.run([sys.executable, "-c", _PEAK_RSS, str(duration), str(log_every)], capture_output=True,
-                          text=True, timeout=600)
+                          text=True, timeout=600, env=env)
     assert done.returncode == 0, done.stderr
     rows, growth = done.stdout.split()
     return int(rows), int(growth)
