@@ -1,7 +1,6 @@
 """Pinocchio model of the whole Pro-OMEGA2: free-flyer trunk, three RSR chains, two loop closures.
 
-The numeric ground truth for the leg's mass and closed-loop kinematics (DESIGN.md,
-"Models / Multibody"); the CasADi 3-RSR kinematics (`Leg3RSR`, `eq:leg_mapping`)
+The numeric ground truth for the leg's mass and closed-loop kinematics (README, "Layout"); the CasADi 3-RSR kinematics (`Leg3RSR`, `eq:leg_mapping`)
 must agree with it, and the SRB inertia of `eq:srb_rot` is measured on it
 (`CentroidalInertiaReport`).
 
