@@ -51,5 +51,5 @@ __all__ = [
 
 
 def functions(params: Params) -> dict[str, ca.Function]:
-    """Every CasADi Function an `HFAController` step evaluates, by name (for code generation)."""
-    return HFAController(params).functions
+    """Every CasADi Function an `HFAController` step evaluates, by name (for code generation; SX, nothing compiled)."""
+    return HFAController(params, compiled=False).functions

@@ -16,7 +16,8 @@ One `step()` per 2 ms tick (500 Hz):
    tau_res = tau_des).
 
 Every number the step computes comes from the named CasADi Functions listed by
-`functions` (evaluated on preallocated buffers), and the two QPs are the
+`functions` (evaluated on preallocated buffers, compiled to C by default:
+`compiled`, `hopopt.compiled`), and the two QPs are the
 controller's own warm-started ProxSuite workspaces, so the generated onboard
 code is the same math. Choices the paper leaves open are documented in
 `hfa.planner` and `hfa.allocation`; those made here:
@@ -87,6 +88,7 @@ import warnings
 import casadi as ca
 import numpy as np
 
+from hopopt.compiled import compile_workspaces
 from hopopt.hfa.allocation import EPS_ABS, MAX_ITER, PropellerAllocator, QPStatus, StanceAllocator
 from hopopt.hfa.fsm import Phase, PhaseMachine
 from hopopt.hfa.planner import HFAPlanner
@@ -226,6 +228,11 @@ class HFAController:
         timing: its `hopopt.timing.ComputeTiming` (default: the `hfa` entry of
             `configs/timing.toml`); the simulator reads it to delay each tick's
             actuation by the modeled compute latency.
+        compiled: evaluate the Functions compiled to C (`hopopt.compiled`;
+            the same numbers, bit for bit on the tested inputs, in a fraction
+            of the time) rather than in CasADi's interpreter. `functions` are
+            the SX Functions either way; without a C compiler, or with
+            `HOPOPT_NO_JIT=1`, the interpreter is used.
 
     `step(t, estimate, command) -> Actuation` with `tau_m` (3,) N m, `thrusts`
     (3,) N and the diagnostics described in the module docstring.
@@ -241,11 +248,15 @@ class HFAController:
         eps_abs: float = EPS_ABS,
         max_iter: int = MAX_ITER,
         timing: ComputeTiming | None = None,
+        compiled: bool = True,
     ):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
         propellers_enabled, rp, eps_abs, max_iter = check_controller_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter)
+        if not isinstance(compiled, bool):
+            raise TypeError(f"compiled must be a bool (got {type(compiled).__name__})")
         self.params = params
+        self.compiled = compiled
         self.timing = check_timing(timing, "hfa")
         self.rate_hz: float = params.hfa.rate_hz
         self.propellers_enabled = propellers_enabled
@@ -253,10 +264,13 @@ class HFAController:
         limits = params.robot.limits
         self._safe_thrusts = np.full(3, limits.T_base / 3.0) if propellers_enabled else np.zeros(3)
 
-        self.planner = HFAPlanner(params)
+        self.planner = HFAPlanner(params, compiled=compiled)
         self.phase_machine = PhaseMachine(params)
         self.stance_allocator = StanceAllocator(params, eps_abs=eps_abs, max_iter=max_iter)
         self.propeller_allocator = PropellerAllocator(params, eps_abs=eps_abs, max_iter=max_iter)
+        # The parts built elsewhere keep their SX `functions`; their evaluation workspaces move to C.
+        for part in (self.phase_machine, self.stance_allocator, self.propeller_allocator):
+            compile_workspaces(part, compiled)
         self._leg_state = self.planner.buffered("hfa_leg_state")
         self._vertical = self.planner.buffered("hfa_vertical_force")
         self._attitude = self.planner.buffered("hfa_attitude_moment")

@@ -79,6 +79,8 @@ import casadi as ca
 import numpy as np
 
 from hopopt.checks import finite_matrix, finite_vector
+from hopopt.compiled import built, params_key
+from hopopt.compiled import compiled as compile_function
 from hopopt.models._casadi import BufferedFunction
 from hopopt.models.leg3rsr import Leg3RSR, chain_frames
 from hopopt.models.so3 import attitude_error_sx, rpy_to_R_sx
@@ -269,18 +271,27 @@ class HFAPlanner:
 
     The instance owns one `BufferedFunction` workspace per Function
     (`buffered(name)`), used by its numpy calls and by the controller that
-    owns the planner.
+    owns the planner. With `compiled=True` the workspaces evaluate the
+    Functions compiled to C (`hopopt.compiled.compiled`: same results, a
+    few times faster; the interpreter when no compiler is found or
+    `HOPOPT_NO_JIT=1`); `functions` are the SX Functions either way. The
+    Functions are built once per parameter set in a process
+    (`hopopt.compiled.built`, keyed by every value of `params.robot` and
+    `params.hfa`) and shared by the planners of equal parameters.
     """
 
-    def __init__(self, params: Params):
+    def __init__(self, params: Params, compiled: bool = False):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+        if not isinstance(compiled, bool):
+            raise TypeError(f"compiled must be a bool (got {type(compiled).__name__})")
         self.params = params
-        self.leg = Leg3RSR(params)
+        key = params_key(params)
+        self.leg = built("leg3rsr", key, lambda: Leg3RSR(params))  # stateless: shared by equal parameter sets
         if not self.leg.reachable([0.0, 0.0, -params.robot.l0]):
             raise ValueError("robot.l0: the vertical foot (0, 0, -l0) must be reachable (the foot-target shrink needs it)")
-        self.functions: dict[str, ca.Function] = self._build_functions()
-        self._buffered = {name: BufferedFunction(f) for name, f in self.functions.items()}
+        self.functions: dict[str, ca.Function] = dict(built("hfa_planner", key, self._build_functions))
+        self._buffered = {name: BufferedFunction(compile_function(f, compiled)) for name, f in self.functions.items()}
 
     def buffered(self, name: str) -> BufferedFunction:
         """This planner's preallocated evaluator of Function `name`."""

@@ -36,15 +36,16 @@ __all__ = [
 ]
 
 
-def make_controller(name: str, params, settings: MPCSettings | None = None, timing=None):
+def make_controller(name: str, params, settings: MPCSettings | None = None, timing=None, compiled: bool = True):
     """The baseline called `name`: "mpc" (convex), "nmpc" / "nmpc_rti" (RTI) or "nmpc_full" (full solves).
 
     timing: a `hopopt.timing.ComputeTiming` (default: the controller's entry of `configs/timing.toml`).
+    compiled: evaluate the loop's CasADi Functions compiled to C (`MPCControllerBase`).
     """
     if name == "mpc":
-        return ConvexMPCController(params, settings, timing)
+        return ConvexMPCController(params, settings, timing, compiled=compiled)
     if name in ("nmpc", "nmpc_rti"):
-        return NMPCController(params, settings, mode="rti", timing=timing)
+        return NMPCController(params, settings, mode="rti", timing=timing, compiled=compiled)
     if name == "nmpc_full":
-        return NMPCController(params, settings, mode="full", timing=timing)
+        return NMPCController(params, settings, mode="full", timing=timing, compiled=compiled)
     raise ValueError(f"unknown MPC baseline {name!r}; expected one of 'mpc', 'nmpc', 'nmpc_rti', 'nmpc_full'")

@@ -8,11 +8,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hopopt.compiled import built, compile_workspaces, params_key
+from hopopt.compiled import compiled as compile_function
 from hopopt.hfa.fsm import Phase, PhaseMachine
 from hopopt.hfa.planner import HFAPlanner
 from hopopt.interface import Actuation, Command, StateEstimate
 from hopopt.models._casadi import BufferedFunction
-from hopopt.models.srb import SRBModel
+from hopopt.models.rotors import Rotors
 from hopopt.mpc.problem import NU, MPCPlan, MPCProblem, SolveResult, SolverStatus, build_problem, leg_jacobians_function
 from hopopt.mpc.schedule import ReferenceInputs, SchedulePredictor, build_reference
 from hopopt.mpc.settings import MPCSettings
@@ -111,15 +113,27 @@ class MPCControllerBase:
 
     Subclasses implement `_solve(problem, t) -> SolveResult` and set `name`
     and `timing_name` (the entry of `configs/timing.toml`).
+
+    `compiled` (default True): the CasADi Functions evaluated numerically in
+    the loop (the HFA planner's and phase machine's, the schedule template,
+    the leg Jacobians, the convex MPC's horizon linearization) run compiled
+    to C (`hopopt.compiled`; the same numbers, in a fraction of the time);
+    False, no C compiler, or `HOPOPT_NO_JIT=1`: CasADi's interpreter. Their
+    graphs are built once per parameter set and settings in a process.
     """
 
     name = "mpc"
     timing_name = "mpc"
     diagnostic_units = DIAGNOSTIC_UNITS
 
-    def __init__(self, params: Params, settings: MPCSettings | None = None, timing: ComputeTiming | None = None):
+    def __init__(
+        self, params: Params, settings: MPCSettings | None = None, timing: ComputeTiming | None = None, compiled: bool = True
+    ):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+        if not isinstance(compiled, bool):
+            raise TypeError(f"compiled must be a bool (got {type(compiled).__name__})")
+        self.compiled = compiled
         if settings is None:
             from hopopt.mpc.settings import load_settings
 
@@ -139,18 +153,21 @@ class MPCControllerBase:
         self.clock = ComputeClock(self.timing)  # the simulator binds the run's clock (bind_clock)
         self.rate_hz: float = settings.loop.rate_hz
         self.solve_period = 1.0 / settings.loop.solve_rate_hz
-        self.planner = HFAPlanner(params)
+        self.planner = HFAPlanner(params, compiled=compiled)
         self.leg = self.planner.leg
         self.fsm = PhaseMachine(params)
-        self.predictor = SchedulePredictor(params, settings)
-        self._leg_jacobians = {
-            phase: BufferedFunction(leg_jacobians_function(self.leg, settings.horizon_steps(phase))) for phase in (0, 1)
-        }
+        compile_workspaces(self.fsm, compiled)
+        self.predictor = SchedulePredictor(params, settings, compiled=compiled)
+        self._leg_jacobians = {}
+        for phase in (0, 1):
+            N = settings.horizon_steps(phase)
+            function = built("mpc_leg_jacobians", f"{params_key(params)}|{N}", lambda N=N: leg_jacobians_function(self.leg, N))
+            self._leg_jacobians[phase] = BufferedFunction(compile_function(function, compiled))
         self._leg_state = self.planner.buffered("hfa_leg_state")
         self._foot_target = self.planner.buffered("hfa_foot_target")
         self._joint_pd = self.planner.buffered("hfa_flight_joint_pd")
         self._vertical = self.planner.buffered("hfa_vertical_force")
-        self.rotors = SRBModel(params).rotors
+        self.rotors = Rotors(params)
         self.reset_counters()
         self.ground_height = settings.loop.initial_ground_height
         self.last_problem: MPCProblem | None = None

@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from hopopt.compiled import built, compiled_nlpsol, params_key
 from hopopt.hfa.fsm import Phase
 from hopopt.models import so3
 from hopopt.models.srb import SRBModel
@@ -141,19 +142,26 @@ class NMPC:
     """The nonlinear SRB OCP of `MPCProblem` as CasADi NLPs, one per horizon layout, built once.
 
     `solve(problem, warm=None, t_solve=0) -> SolveResult`; `mode` "full" or "rti".
+    `compile_nlp=True` creates each solver with the NLP's own functions
+    (objective, constraints, their derivatives) compiled to C
+    (`hopopt.compiled.compiled_nlpsol`: the same iterates; the first use of
+    a problem compiles for a minute or two per layout, then it is cached).
     """
 
-    def __init__(self, params: Params, settings: MPCSettings, mode: str = "full"):
+    def __init__(self, params: Params, settings: MPCSettings, mode: str = "full", compile_nlp: bool = False):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
         if not isinstance(settings, MPCSettings):
             raise TypeError(f"settings must be MPCSettings (got {type(settings).__name__})")
         if mode not in ("full", "rti"):
             raise ValueError(f"mode must be 'full' or 'rti' (got {mode!r})")
+        if not isinstance(compile_nlp, bool):
+            raise TypeError(f"compile_nlp must be a bool (got {type(compile_nlp).__name__})")
         self.params = params
+        self.compile_nlp = compile_nlp
         self.settings = settings
         self.mode = mode
-        self.model = SRBModel(params, propeller_drag=False)
+        self.model = built("srb_model_no_drag", params_key(params), lambda: SRBModel(params, propeller_drag=False))
         limits = params.robot.limits
         self.collective_rows = 3.0 * limits.t_max > limits.T_max
         self.n_sides = settings.constraints.friction_polygon_sides
@@ -281,7 +289,7 @@ class NMPC:
         self._single_shooting_states = None if multiple else ca.Function("nmpc_states", [W, P], [ca.horzcat(*states)])
         opts = self._solver_options(W, P, r, G, [a == b for a, b in zip(lbg, ubg)])
         solver_name = "sqpmethod" if self.mode == "rti" else s.nmpc.full.solver
-        solver = ca.nlpsol(f"nmpc_{'stance' if stance[0] else 'flight'}", solver_name, nlp, opts)
+        solver = compiled_nlpsol(f"nmpc_{'stance' if stance[0] else 'flight'}", solver_name, nlp, opts, self.compile_nlp)
         return _NLP(
             N=N, stance=stance, solver=solver, n_w=int(W.numel()), n_g=int(G.numel()), x_index=x_index,
             u_index=u_index, lbg=np.array(lbg, dtype=float), ubg=np.array(ubg, dtype=float), torque_rows=torque_rows,
@@ -542,14 +550,23 @@ def _qp_options(qpsol: str, tol: float, max_iter: int) -> dict:
 
 
 class NMPCController(MPCControllerBase):
-    """The NMPC as a `Controller`: `NMPCController(params, settings, mode="full" | "rti")`; see `NMPC` and `MPCControllerBase`."""
+    """The NMPC as a `Controller`: `NMPCController(params, settings, mode="full" | "rti")`; see `NMPC` and `MPCControllerBase`.
 
-    def __init__(self, params: Params, settings: MPCSettings | None = None, mode: str = "rti", timing: ComputeTiming | None = None):
+    `compiled` (default True) is `MPCControllerBase`'s (the loop's Functions);
+    `compile_nlp` (default False) is `NMPC`'s: the solver's NLP functions
+    compiled to C, off by default because the first use of each problem
+    variant compiles for a minute or two per horizon layout.
+    """
+
+    def __init__(
+        self, params: Params, settings: MPCSettings | None = None, mode: str = "rti", timing: ComputeTiming | None = None,
+        compiled: bool = True, compile_nlp: bool = False,
+    ):
         self.timing_name = "nmpc" if mode == "rti" else "nmpc-full"
-        super().__init__(params, settings, timing)
+        super().__init__(params, settings, timing, compiled)
         self.mode = mode
         self.name = f"nmpc_{mode}"
-        self.nmpc = NMPC(params, self.settings, mode=mode)
+        self.nmpc = NMPC(params, self.settings, mode=mode, compile_nlp=compile_nlp)
 
     def _solve(self, problem: MPCProblem, t: float) -> SolveResult:
         return self.nmpc.solve(problem, self.warm, t)

@@ -50,6 +50,8 @@ from enum import IntEnum
 import casadi as ca
 import numpy as np
 
+from hopopt.compiled import built, canonical_key, params_key
+from hopopt.compiled import compiled as compile_function
 from hopopt.hfa.planner import vertical_force_sx
 from hopopt.models._casadi import BufferedFunction
 from hopopt.mpc.settings import MPCSettings, ScheduleSettings
@@ -224,9 +226,12 @@ class SchedulePredictor:
     `predict(phase, z, v_z, ...)` returns a `ContactSchedule` (see the module
     docstring for the model). The reference collective thrust is T_base
     (`params.robot.limits.T_base`) when `settings.schedule.thrust_in_template`.
+    The template Function is built once per parameter set and schedule
+    settings in a process (`hopopt.compiled.built`); `compiled=True`
+    evaluates it compiled to C (`hopopt.compiled.compiled`).
     """
 
-    def __init__(self, params: Params, settings: MPCSettings):
+    def __init__(self, params: Params, settings: MPCSettings, compiled: bool = False):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
         if not isinstance(settings, MPCSettings):
@@ -238,8 +243,9 @@ class SchedulePredictor:
         self.thrust_ref = params.robot.limits.T_base if self.settings.thrust_in_template else 0.0
         self.g_eff = self.gravity - self.thrust_ref / self.mass
         self.steps = {PhaseKind.STANCE: self.settings.stance_steps, PhaseKind.FLIGHT: self.settings.flight_steps}
-        self.template_function = build_template_function(params, self.settings)
-        self._template = BufferedFunction(self.template_function)
+        key = params_key(params) + canonical_key(self.settings)
+        self.template_function = built("mpc_stance_template", key, lambda: build_template_function(params, self.settings))
+        self._template = BufferedFunction(compile_function(self.template_function, compiled))
         n = self.settings.template_steps
         self._t_template = np.arange(n + 1) * self.settings.template_dt
 
