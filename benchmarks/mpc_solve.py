@@ -12,12 +12,15 @@ medians and 99th percentiles are the packaged latency models of
 Printed: the grid (steps per stance / flight, N per starting phase), the
 horizon lengths met, and per baseline the median and 99th percentile of the
 solve time and of the whole `step()` (every tick). With `--json PATH` the
-numbers are written as JSON with the keys `convex`, `nmpc_full`,
+numbers are written as JSON with the keys `convex`, `convex_onboard` (the
+convex MPC's C/C++ twin, `hopopt codegen --controller mpc`; with
+`speedup_vs_convex`, the ratio of the two medians of this run), `nmpc_full`,
 `nmpc_rti`, each holding `median_ms`, `p99_ms` (per solve) and `horizon_s`
 (median horizon of the solves) plus the per-tick figures.
 
 Targets on the 2-core machine (horizon covering one full hop): convex MPC
-median <= 2 ms, NMPC RTI median <= 10 ms. The script reports, it does not
+median <= 2 ms, its onboard twin <= 0.5 ms on an idle machine and >= 3x
+faster than the Python convex MPC of the same run, NMPC RTI median <= 10 ms. The script reports, it does not
 assert.
 
 OpenBLAS is limited to one thread (`OPENBLAS_NUM_THREADS=1`, set before numpy
@@ -71,12 +74,18 @@ law = "rigid"
 mu = 0.8
 """
 
-VARIANTS = {"convex": "mpc", "nmpc_full": "nmpc_full", "nmpc_rti": "nmpc_rti"}
+VARIANTS = {"convex": "mpc", "convex_onboard": "mpc-onboard", "nmpc_full": "nmpc_full", "nmpc_rti": "nmpc_rti"}
 
 
 def measure(key: str, params, settings, scenario: Path, duration: float) -> dict:
     # Synchronous (zero modeled latency): every plan is used on the tick it was solved, as measured here.
-    controller = make_controller(VARIANTS[key], params, settings, timing=ZERO_TIMING)
+    if key == "convex_onboard":
+        # The convex MPC's C/C++ twin (hopopt codegen --controller mpc), built for these settings on first use.
+        from hopopt.codegen.mpc_onboard import OnboardMPCController
+
+        controller = OnboardMPCController(params, settings, timing=ZERO_TIMING)
+    else:
+        controller = make_controller(VARIANTS[key], params, settings, timing=ZERO_TIMING)
     result = simulate(params, str(scenario), controller, plant="srb", duration=duration, progress=False)
     log = result.log
     solved = log["diag_solved_this_tick"] > 0
@@ -99,6 +108,10 @@ def measure(key: str, params, settings, scenario: Path, duration: float) -> dict
         "ticks_over_2ms": int(np.sum(tick_ms > 2.0)),
         "hold_tick_median_ms": float(np.median(hold_ms)),
         "hold_tick_p99_ms": float(np.percentile(hold_ms, 99)),
+        # The controller's own time on those ticks (its wall_compute_time_us; for convex_onboard the C++ step
+        # without the ctypes wrapper: the onboard tick latency).
+        "hold_compute_median_ms": float(np.median(log["diag_wall_compute_time_us"][~solved] / 1e3)),
+        "hold_compute_p99_ms": float(np.percentile(log["diag_wall_compute_time_us"][~solved] / 1e3, 99)),
         "ticks": int(len(tick_ms)),
         "iterations_median": float(np.median(log["diag_solver_iterations"][solved])),
         "fell": bool(result.fell),
@@ -109,7 +122,7 @@ def measure(key: str, params, settings, scenario: Path, duration: float) -> dict
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=2.0, help="simulated seconds per baseline (default 2)")
-    parser.add_argument("--only", default=",".join(VARIANTS), help="comma-separated subset of convex,nmpc_full,nmpc_rti")
+    parser.add_argument("--only", default=",".join(VARIANTS), help="comma-separated subset of convex,convex_onboard,nmpc_full,nmpc_rti")
     parser.add_argument("--json", default=None, help="write the numbers to this JSON file")
     args = parser.parse_args(argv)
     keys = [k.strip() for k in args.only.split(",") if k.strip()]
@@ -140,7 +153,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['tick_median_ms']:>9.3f} {r['tick_p99_ms']:>9.3f} {r['ticks_over_2ms']:>6} "
               f"{r['horizon_s']:>8.3f} ({r['horizon_min_s']:.3f}-{r['horizon_max_s']:.3f}) {r['iterations_median']:>6.0f}"
               + ("  FELL" if r["fell"] else ""))  # fmt: skip
-    targets = {"convex": 2.0, "nmpc_rti": 10.0}
+    targets = {"convex": 2.0, "convex_onboard": 0.5, "nmpc_rti": 10.0}
+    if "convex" in results and "convex_onboard" in results:
+        # Measured in this run, one after the other on the same machine and load.
+        ratio = results["convex"]["median_ms"] / results["convex_onboard"]["median_ms"]
+        results["convex_onboard"]["speedup_vs_convex"] = ratio
+        print(f"convex_onboard: median solve {ratio:.2f}x faster than the Python convex MPC in this run (target >= 3x)")
     print(f"{'':<10} hold ticks (no solve): " + ", ".join(
         f"{k} {r['hold_tick_median_ms']:.3f} / {r['hold_tick_p99_ms']:.3f} ms" for k, r in results.items()) + " (median / p99)")
     for key, target in targets.items():

@@ -158,9 +158,15 @@ def _compare(args) -> int:
 
 
 def _codegen(args) -> int:
+    if args.out is None:
+        args.out = "mpc_onboard" if args.controller == "mpc" else "hfa_onboard"
     check_output_dir(args.out, create_parents=False)
     from hopopt.codegen import codegen_main
 
+    if args.controller == "mpc":
+        from hopopt.codegen.mpc_export import codegen_mpc_main
+
+        return codegen_mpc_main(args.out, build=not args.no_build, params=load(args.config))
     return codegen_main(args.out, build=not args.no_build, params=load(args.config))
 
 
@@ -195,6 +201,8 @@ controllers (each built-in one with its compute-latency model from configs/timin
                compiled and cached on first use
   mpc          convex SRB-MPC: the single rigid body linearized along the predicted
                reference, one ProxSuite QP per solve
+  mpc-onboard  the same convex MPC computed by the generated C/C++ library
+               (`hopopt codegen --controller mpc`); compiled and cached on first use
   nmpc         nonlinear SRB NMPC (multiple shooting, CasADi) as a real-time iteration:
                ONE Gauss-Newton SQP step per solve, warm-started from the previous
                solution shifted in time ([nmpc.rti] of configs/mpc.toml)
@@ -307,9 +315,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--config", default=None, metavar="FILE", help="parameter TOML file (default: the packaged pro_omega2.toml)")
     p_cmp.set_defaults(func=_compare)
 
-    p_gen = sub.add_parser("codegen", help="export the HFA to C/C++ for the robot and build it")
-    p_gen.add_argument("--out", default="hfa_onboard", metavar="DIR",
-                       help="output folder, made if missing in an existing folder (default: ./hfa_onboard)")
+    p_gen = sub.add_parser("codegen", help="export the HFA (or the convex MPC) to C/C++ for the robot and build it")
+    p_gen.add_argument("--controller", default="hfa", choices=("hfa", "mpc"),
+                       help="hfa (default): the HFA controller; mpc: the convex SRB-MPC (settings of configs/mpc.toml)")
+    p_gen.add_argument("--out", default=None, metavar="DIR",
+                       help="output folder, made if missing in an existing folder (default: ./hfa_onboard, ./mpc_onboard)")
     p_gen.add_argument("--no-build", action="store_true", help="only write the sources and print the build commands")
     p_gen.add_argument("--config", default=None, metavar="FILE", help="parameter TOML file (default: the packaged pro_omega2.toml)")
     p_gen.set_defaults(func=_codegen)

@@ -12,6 +12,13 @@
   the `Controller` protocol over the built `hfa_step` (`hopopt.codegen.onboard`);
 * `codegen_main(out_dir, build=True)`: `hopopt codegen --out DIR`.
 
+The convex SRB-MPC has the same kind of twin (`hopopt codegen --controller
+mpc`): `export_mpc` / `build_mpc` (`hopopt.codegen.mpc_export`: the
+generated C of the `hopopt.mpc.condensed` QP Functions and the other
+Functions the Python MPC evaluates, the C++ runtime `runtime/mpc_runtime.*`)
+and `OnboardMPCController(params, settings=None, timing=None, build_dir=None)`
+(`hopopt.codegen.mpc_onboard`), `--controller mpc-onboard` in run / compare.
+
 The C API for firmware is documented at the top of `runtime/hfa_runtime.hpp`
 and in the exported folder's README.md.
 """
@@ -40,6 +47,8 @@ from hopopt.codegen.onboard import (
     OnboardHFAController,
     default_cache_dir,
 )
+from hopopt.codegen.mpc_export import MPCBuildError, build_mpc, codegen_mpc_main, export_mpc, mpc_fingerprint
+from hopopt.codegen.mpc_onboard import OnboardMPC, OnboardMPCController
 from hopopt.codegen.vendor import THIRD_PARTY
 from hopopt.params import Params, load
 
@@ -62,6 +71,13 @@ __all__ = [
     "HFAOptions",
     "default_cache_dir",
     "codegen_main",
+    "export_mpc",
+    "build_mpc",
+    "mpc_fingerprint",
+    "codegen_mpc_main",
+    "MPCBuildError",
+    "OnboardMPC",
+    "OnboardMPCController",
 ]
 
 

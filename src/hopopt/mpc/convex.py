@@ -47,7 +47,10 @@ Problem (shared with the NMPC, built by `build_problem`):
 The QP is condensed (states eliminated by the linear recursion), dense, its
 variables scaled (forces in units of m g), solved by ProxSuite's dense backend
 with box constraints; one workspace per horizon layout, allocated once and
-warm-started from its previous solution. Tolerances: `convex.eps_abs`
+warm-started from its previous solution. The QP data (H, g, C, l, u, boxes)
+are the CasADi Functions of `hopopt.mpc.condensed`, which the onboard twin
+(`hopopt codegen --controller mpc`) exports to C; `ConvexSRBMPC.qp_data_numpy`
+keeps the numpy construction as the reference. Tolerances: `convex.eps_abs`
 (default 1e-6, in the scaled variables) and `convex.eps_rel` (0).
 
 `ConvexMPCController` wraps it into the `Controller` protocol; the sampled
@@ -66,11 +69,14 @@ import casadi as ca
 import numpy as np
 import proxsuite
 
+from hopopt.compiled import built, params_key
+from hopopt.compiled import compiled as compile_function
 from hopopt.hfa.fsm import Phase
 from hopopt.models import so3
 from hopopt.models._casadi import BufferedFunction
 from hopopt.models.srb import SRBModel
 from hopopt.mpc.loop import DIAGNOSTIC_KEYS, MPCControllerBase
+from hopopt.mpc.condensed import qp_data_function
 from hopopt.mpc.problem import (
     NU,
     NX,
@@ -98,6 +104,7 @@ __all__ = [
     "build_problem",
     "friction_polygon",
     "horizon_linearization_function",
+    "interval_linearization_function",
     "DIAGNOSTIC_KEYS",
 ]
 
@@ -117,6 +124,17 @@ def horizon_linearization_function(model: SRBModel, N: int, exact: bool = False)
     reference input, in the error coordinates of node k+1 (rotation part
     log(R_next^T R_step)).
     """
+    single = interval_linearization_function(model, exact)
+    names = single.name_in()
+    # A serial map of the single-interval Function: evaluated in a loop, not inlined N times.
+    mapped = single.map(N, "serial")
+    args = mapped.mx_in()
+    # Expanded to one SX Function: no MX call overhead per evaluation, C-exportable as is.
+    return ca.Function("mpc_horizon_linearization", args, mapped.call(args), names, ["A", "B", "d"]).expand()
+
+
+def interval_linearization_function(model: SRBModel, exact: bool = False) -> ca.Function:
+    """`mpc_interval_linearization`: one interval of `horizon_linearization_function` (inputs (3, 1), (3, 3), scalar dt)."""
     step = model.functions["srb_step"]
     lin = model.functions["srb_step_linearization" if exact else "srb_linearization"]
     p, v, omega, f_c, t, r_c = (ca.SX.sym(n, 3) for n in ("p", "v", "omega", "f_c", "t", "r_c"))
@@ -136,11 +154,21 @@ def horizon_linearization_function(model: SRBModel, N: int, exact: bool = False)
         ["A", "B", "d"],
         {"cse": True},
     )
-    # A serial map of the single-interval Function: evaluated in a loop, not inlined N times.
+    return single
+
+
+def _mapped_horizon_linearization(single: ca.Function, N: int) -> ca.Function:
+    """`mpc_horizon_linearization` as a serial map of a (compiled) single-interval Function, not expanded.
+
+    For the compiled evaluation: the same numbers as the expanded SX
+    Function (the same operations per interval), the compiler sees one
+    interval (about 1 s to compile instead of 20-30 s for the N-fold
+    expansion) and the map's loop runs in CasADi's C++ (about 2.5x the
+    expanded C's time, a seventh of the interpreter's).
+    """
     mapped = single.map(N, "serial")
     args = mapped.mx_in()
-    # Expanded to one SX Function: no MX call overhead per evaluation, C-exportable as is.
-    return ca.Function("mpc_horizon_linearization", args, mapped.call(args), names, ["A", "B", "d"]).expand()
+    return ca.Function("mpc_horizon_linearization", args, mapped.call(args), single.name_in(), ["A", "B", "d"])
 
 
 def _hstack3(M: np.ndarray) -> np.ndarray:
@@ -288,22 +316,28 @@ class ConvexSRBMPC:
     from the nonlinear step). "exact" differentiates `srb_step` itself
     (`srb_step_linearization`), exact to round-off but about 10x slower to
     evaluate (17.6k CasADi operations per interval).
+
+    The linearization Functions are built once per parameter set and horizon
+    in a process (`hopopt.compiled.built`) and, with `compiled=True`,
+    evaluated compiled to C (`hopopt.compiled.compiled`).
     """
 
-    def __init__(self, params: Params, settings: MPCSettings):
+    def __init__(self, params: Params, settings: MPCSettings, compiled: bool = False):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
         if not isinstance(settings, MPCSettings):
             raise TypeError(f"settings must be MPCSettings (got {type(settings).__name__})")
         self.params = params
         self.settings = settings
-        self.model = SRBModel(params, propeller_drag=False)
+        key = params_key(params)
+        self.model = built("srb_model_no_drag", key, lambda: SRBModel(params, propeller_drag=False))
         limits = params.robot.limits
         self.collective_rows = 3.0 * limits.t_max > limits.T_max
         self.n_sides = settings.constraints.friction_polygon_sides
         self.exact = settings.convex.discretization == "exact"
         self._lin: dict[int, BufferedFunction] = {}
         self._work: dict[int, _QPWorkspace] = {}
+        self._qp: dict[int, BufferedFunction] = {}
         n_s, n_f = settings.schedule.stance_steps, settings.schedule.flight_steps
         layouts = {
             int(Phase.STANCE): [True] * n_s + [False] * n_f + [True] * n_s,
@@ -311,10 +345,26 @@ class ConvexSRBMPC:
         }
         for phase, stance in layouts.items():
             N = len(stance)
-            self._lin[phase] = BufferedFunction(horizon_linearization_function(self.model, N, exact=self.exact))
+            self._lin[phase] = BufferedFunction(self._linearization_function(key, N, compiled))
             self._work[phase] = _QPWorkspace(
                 np.array(stance), self.n_sides, self.collective_rows, settings.convex, force_scale=params.robot.weight
             )
+            # The condensed QP data as one CasADi Function (hopopt.mpc.condensed), shared with the onboard twin.
+            self._qp[phase] = BufferedFunction(compile_function(built(
+                "mpc_qp_data", f"{key}|{tuple(stance)}|{self.n_sides}|{self.collective_rows}|{self.exact}",
+                lambda stance=stance: qp_data_function(
+                    self.model, stance, self.n_sides, self.collective_rows, params.robot.weight, self.exact
+                ),
+            ), compiled))  # fmt: skip
+
+    def _linearization_function(self, key: str, N: int, compiled: bool) -> ca.Function:
+        """The horizon linearization this instance evaluates: the map of the compiled interval, else the expanded SX."""
+        if compiled:
+            single = built("mpc_interval_linearization", f"{key}|{self.exact}", lambda: interval_linearization_function(self.model, self.exact))
+            fast = compile_function(single)
+            if fast is not single:
+                return _mapped_horizon_linearization(fast, N)
+        return built("mpc_horizon_linearization", f"{key}|{N}|{self.exact}", lambda: horizon_linearization_function(self.model, N, exact=self.exact))
 
     def workspace(self, phase: int) -> _QPWorkspace:
         return self._work[int(phase)]
@@ -439,7 +489,33 @@ class ConvexSRBMPC:
         return x[self.workspace(problem.phase).full_index]
 
     def qp_data(self, problem: MPCProblem) -> QPData:
-        """The QP exactly as ProxSuite receives it: condensed, constrained, and scaled.
+        """The QP exactly as ProxSuite receives it, from the `mpc_qp_data_*` Function of the layout (`hopopt.mpc.condensed`).
+
+        The same numbers as `qp_data_numpy` to rounding (tests/test_codegen_mpc.py);
+        also fills the workspace's condensed state map (G, c) for `_plan`.
+        """
+        ws = self.workspace(problem.phase)
+        if not np.array_equal(problem.schedule.stance, ws.stance):
+            raise ValueError(f"problem layout (stance pattern {problem.schedule.stance.astype(int)}) does not match the workspace")
+        ref, sch = problem.reference, problem.schedule
+        out = self._qp[problem.phase](
+            ref.p.T, ref.v.T, _hstack3(ref.R), ref.omega.T, ref.f_c.T, ref.thrusts.T, ref.r_c.T, sch.dt[None, :],
+            problem.p0, problem.v0, problem.R0, problem.omega0, problem.state_weights.T, problem.p_target.T,
+            problem.v_target.T, problem.omega_target.T, problem.input_weights, problem.u_lower.T, problem.u_upper.T,
+            _hstack3(problem.torque_rows), problem.tau_bound, problem.friction_rows, problem.thrust_sum_max,
+        )  # fmt: skip
+        H, g, C, l, u, l_box, u_box, GT, c = out
+        ws.G[...] = GT.T.reshape(ws.N + 1, 12, ws.n)
+        ws.c[...] = c.T
+        return QPData(
+            H=np.array(H), g=np.array(g), C=np.array(C), l=np.array(l), u=np.array(u),
+            l_box=np.array(l_box), u_box=np.array(u_box), scale=ws.scale,
+        )  # fmt: skip
+
+    def qp_data_numpy(self, problem: MPCProblem) -> QPData:
+        """`qp_data` computed with numpy (`linearize`, `condense`, `constraints`): the reference the Functions are tested against.
+
+        The QP exactly as ProxSuite receives it: condensed, constrained, and scaled.
 
         Variables are scaled to comparable magnitudes, contact forces in units
         of the robot's weight m g and thrusts in N (u = scale * u_scaled):
@@ -578,9 +654,11 @@ class ConvexMPCController(MPCControllerBase):
     name = "mpc"
     timing_name = "mpc"
 
-    def __init__(self, params: Params, settings: MPCSettings | None = None, timing: ComputeTiming | None = None):
-        super().__init__(params, settings, timing)
-        self.mpc = ConvexSRBMPC(params, self.settings)
+    def __init__(
+        self, params: Params, settings: MPCSettings | None = None, timing: ComputeTiming | None = None, compiled: bool = True
+    ):
+        super().__init__(params, settings, timing, compiled)
+        self.mpc = ConvexSRBMPC(params, self.settings, compiled=compiled)
 
     def _solve(self, problem: MPCProblem, t: float) -> SolveResult:
         return self.mpc.solve(problem, self.warm, t)
