@@ -2,7 +2,7 @@
 
 The block and its two calibration figures (a fixed pure-Python loop in ns per
 iteration; 100 chained 3x3 matrix products compiled to C by
-`hopopt.sim._compile.compiled`, in ns per call, net of the call overhead) are
+`hopopt.compiled.compiled`, in ns per call, net of the call overhead) are
 described in `hopopt.benchmarking`. The summary line goes to stderr, the
 JSON to stdout.
 

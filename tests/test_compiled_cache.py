@@ -251,12 +251,6 @@ def test_disabled_returns_the_function_itself():
         hc.compiled("not a function")
 
 
-def test_sim_compile_re_exports_the_shared_module():
-    from hopopt.sim import _compile
-
-    assert _compile.compiled is hc.compiled and _compile.BufferedCall is hc.BufferedCall and _compile.cache_dir is hc.cache_dir
-
-
 # --------------------------------------------------------------------------- #
 # Built Functions per parameter set
 # --------------------------------------------------------------------------- #

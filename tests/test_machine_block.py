@@ -26,7 +26,7 @@ import pytest
 
 import hopopt
 from hopopt import benchmarking as bm
-from hopopt.sim._compile import BufferedCall, compiled
+from hopopt.compiled import BufferedCall, compiled
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 

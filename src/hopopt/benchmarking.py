@@ -22,7 +22,7 @@ block holds:
     the closed form (n - 1) n (2n - 1) / 6;
   - `compiled_kernel`: 100 chained 3x3 matrix products (the 101st power of a
     fixed rotation matrix) written as a CasADi SX Function and compiled to C
-    by the package's own `hopopt.sim._compile.compiled` (gcc `-O1`, the
+    by the package's own `hopopt.compiled.compiled` (gcc `-O1`, the
     compiled plant's flags, cached on disk), called in place through
     `BufferedCall` `calls` times (default 5000) per timing. `call_ns` is one
     call as Python sees it, `call_overhead_ns` the same for a compiled
@@ -261,10 +261,10 @@ def _time_calls(call, calls: int, repeats: int) -> list[float]:
 
 
 def calibrate_compiled_kernel(products: int = KERNEL_PRODUCTS, calls: int = KERNEL_CALLS, repeats: int = REPEATS) -> dict:
-    """The kernel compiled by `hopopt.sim._compile.compiled`, timed through `BufferedCall` (see the module docstring)."""
+    """The kernel compiled by `hopopt.compiled.compiled`, timed through `BufferedCall` (see the module docstring)."""
     import numpy as np
 
-    from hopopt.sim._compile import BufferedCall, compiled
+    from hopopt.compiled import BufferedCall, compiled
 
     _positive_int(products, "products")
     _positive_int(calls, "calls")
@@ -299,7 +299,7 @@ def calibrate_compiled_kernel(products: int = KERNEL_PRODUCTS, calls: int = KERN
         "repeats": repeats,
         "compiled": bool(is_compiled),
         "max_abs_error_vs_numpy": error,
-        "description": f"{products} chained 3x3 products (CasADi SX -> C via hopopt.sim._compile.compiled, "
+        "description": f"{products} chained 3x3 products (CasADi SX -> C via hopopt.compiled.compiled, "
                        "gcc -O1) called through BufferedCall; kernel_ns = call_ns - call_overhead_ns (identity)",
     }  # fmt: skip
 

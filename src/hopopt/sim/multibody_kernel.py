@@ -1,7 +1,7 @@
 """The multibody plant's compiled step: `multibody_kernel.cpp` against the Pinocchio library of the `pin` wheel.
 
 `load_kernel()` compiles `multibody_kernel.cpp` once into a shared library in
-the simulator's cache folder (`hopopt.sim._compile.cache_dir()`), keyed by a
+the simulator's cache folder (`hopopt.compiled.cache_dir()`), keyed by a
 hash of the source, the flags, the compiler and the Pinocchio version, and
 loads it with ctypes; `MultibodyKernel(plant)` builds one instance of the
 plant's model in it (the `pinocchio.Model` serialized as text, which
@@ -125,7 +125,7 @@ def _compiler_id(cxx: str) -> str:
 def _library_path(tools: _Toolchain) -> Path:
     import pinocchio
 
-    from hopopt.sim._compile import cache_dir
+    from hopopt.compiled import cache_dir
 
     key_text = "\n".join([SOURCE.read_text(), " ".join(tools.command(Path("src"), Path("out"))), _compiler_id(tools.cxx),
                           pinocchio.__version__, str(tools.prefix)])  # fmt: skip

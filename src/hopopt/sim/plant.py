@@ -61,7 +61,7 @@ massless leg's joints are the only coordinates that move: closed-form IK in
 stick, one Newton step along the normal in slip), so the foot does not drift
 into or off the ground. Each mode's step, its guards at the end point and
 the auxiliary outputs are one CasADi SX Function compiled to C
-(`hopopt.sim._compile`, a few microseconds per call).
+(`hopopt.compiled`, a few microseconds per call).
 
 Rigid impact: at touchdown on a rigid patch `plastic_impact` (friction-cone
 respecting, W from `srb_plant_contact_kinematics`) changes the twist and the
@@ -92,7 +92,7 @@ from hopopt.models import so3
 from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.models.srb import SRBModel
 from hopopt.params import Params
-from hopopt.sim._compile import BufferedCall, compiled
+from hopopt.compiled import BufferedCall, compiled
 from hopopt.sim.actuators import thrust_rate_sx
 from hopopt.sim.contact import (
     PATCH_PARAMS,

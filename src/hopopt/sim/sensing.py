@@ -54,7 +54,7 @@ from hopopt.interface import StateEstimate
 from hopopt.models import so3
 from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.params import Params
-from hopopt.sim._compile import BufferedCall, compiled
+from hopopt.compiled import BufferedCall, compiled
 
 __all__ = ["SensingPreset", "PRESETS", "preset", "Estimator", "LatencyModel"]
 

@@ -59,7 +59,7 @@ Cost, in-place orbit, 1 worker (264 ticks, 597 sub-steps): 0.18 s (the
 recorded hop 0.04 s, controller 0.06 s, plant 0.07 s) against 1.33 s for
 `jacobian_fd` without its check (34 hops) and 2.74 s with it (68 hops). The
 compiled Functions are built once per parameter set (~20 s of C compilation
-the first time, then cached on disk by `hopopt.sim._compile`).
+the first time, then cached on disk by `hopopt.compiled`).
 """
 
 from __future__ import annotations

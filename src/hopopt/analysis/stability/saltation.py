@@ -66,7 +66,7 @@ import casadi as ca
 import numpy as np
 
 from hopopt.models import so3
-from hopopt.sim._compile import BufferedCall, compiled
+from hopopt.compiled import BufferedCall, compiled
 from hopopt.sim.contact import ContactMode
 from hopopt.sim.plant import NC, NU, NX, HybridState, SRBPlant
 
@@ -338,7 +338,7 @@ class PlantDerivatives:
 
     Built by `plant_derivatives(plant)`; the compiled Functions behind it are
     shared by every instance of the same parameter set (built once, C
-    compiled through `hopopt.sim._compile`, cached on disk).
+    compiled through `hopopt.compiled`, cached on disk).
     """
 
     def __init__(self, plant: SRBPlant):

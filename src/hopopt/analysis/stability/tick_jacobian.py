@@ -28,7 +28,7 @@ import numpy as np
 from hopopt.analysis.stability.saltation import NX, UnsupportedHybridEvent
 from hopopt.models.leg3rsr import Leg3RSR
 from hopopt.params import attitude_gains
-from hopopt.sim._compile import BufferedCall, compiled
+from hopopt.compiled import BufferedCall, compiled
 
 __all__ = ["ActiveSetQP", "solve_active_set", "TickJacobian", "HFATickModel", "check_analytic_support", "ACTIVE_TOLERANCE"]
 
