@@ -206,6 +206,9 @@ controllers (each built-in one with its compute-latency model from configs/timin
   nmpc         nonlinear SRB NMPC (multiple shooting, CasADi) as a real-time iteration:
                ONE Gauss-Newton SQP step per solve, warm-started from the previous
                solution shifted in time ([nmpc.rti] of configs/mpc.toml)
+  nmpc-onboard the same real-time iteration with its SQP step in generated C (the
+               Jacobians and Gauss-Newton Hessian as CasADi C, PIQP from the casadi
+               wheel): bit-identical to nmpc, compiled and cached on first use
   nmpc-full    the same NMPC problem solved to convergence at every solve (IPOPT by
                default, or sqpmethod: [nmpc.full] of configs/mpc.toml); slower, the
                reference for what the real-time iteration gives up

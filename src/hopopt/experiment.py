@@ -13,7 +13,7 @@ from hopopt.fileio import write_json_atomically
 from hopopt.interface import Controller
 from hopopt.params import Params
 
-CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "mpc-onboard", "nmpc", "nmpc-full")  # "nmpc" runs one SQP step per solve (RTI)
+CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "mpc-onboard", "nmpc", "nmpc-onboard", "nmpc-full")  # "nmpc" runs one SQP step per solve (RTI)
 PLANTS = ("srb", "multibody")
 SENSING = ("ideal", "realistic")
 TIMING_PREFIX = "timing."
@@ -55,7 +55,7 @@ class ControllerSpec:
             if not (isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str)):
                 raise ValueError(f"controller overrides must be (dotted_path, value) pairs (got {item!r})")
         object.__setattr__(self, "overrides", items)
-        if not self.propellers_enabled and self.name in ("mpc", "mpc-onboard", "nmpc", "nmpc-full"):
+        if not self.propellers_enabled and self.name in ("mpc", "mpc-onboard", "nmpc", "nmpc-onboard", "nmpc-full"):
             raise ValueError(f"--no-propellers is only supported by the HFA controllers (got {self.name!r})")
 
     @property
@@ -82,7 +82,7 @@ class ControllerSpec:
     def settings(self):
         """The MPC baselines' `MPCSettings` with the overrides applied (None for the others)."""
         _, values = self._split()
-        if self.name not in ("mpc", "mpc-onboard", "nmpc", "nmpc-full"):
+        if self.name not in ("mpc", "mpc-onboard", "nmpc", "nmpc-onboard", "nmpc-full"):
             if values:
                 key = next(iter(values))
                 what = "the HFA's settings are parameters (hfa.* paths of the parameter file)" if self.builtin else "an imported controller takes only Params"
@@ -149,6 +149,13 @@ def make_controller(name: str, params: Params, propellers_enabled: bool = True, 
         from hopopt.codegen.mpc_onboard import OnboardMPCController
 
         return OnboardMPCController(params, settings, timing=timing)
+    if name == "nmpc-onboard":
+        if not propellers_enabled:
+            raise ValueError(f"--no-propellers is only supported by the HFA controllers (got {name!r})")
+        from hopopt.codegen.nmpc_export import OnboardNMPCController
+        from hopopt.timing import load_timing
+
+        return OnboardNMPCController(params, settings, timing=load_timing("nmpc-onboard") if timing is None else timing)
     if name in ("mpc", "nmpc", "nmpc-full"):
         if not propellers_enabled:
             raise ValueError(f"--no-propellers is only supported by the HFA controllers (got {name!r})")
