@@ -416,3 +416,25 @@ def test_mpc_onboard_is_a_run_controller(params, default_library):
     assert isinstance(controller, OnboardMPCController)
     with pytest.raises(ValueError, match="no-propellers"):
         ControllerSpec("mpc-onboard", propellers_enabled=False)
+
+
+def test_folder_copied_elsewhere_builds_without_python_and_replays_equal(params, hopping_events, tmp_path):
+    """The exported folder, copied to a fresh place, builds with `env -i PATH=/usr/bin:/bin sh build.sh` and replays to 1e-8."""
+    import shutil
+    import subprocess
+
+    from hopopt.codegen.mpc_export import MPC_LIBRARY_NAME, export_mpc
+
+    exported = tmp_path / "exported"
+    export_mpc(params, exported)
+    moved = tmp_path / "elsewhere" / "mpc"
+    shutil.copytree(exported, moved)
+    shutil.rmtree(exported)  # nothing may point back at the export
+    done = subprocess.run(["env", "-i", "PATH=/usr/bin:/bin", "sh", "build.sh"], cwd=moved, capture_output=True,
+                          text=True, timeout=900)
+    assert done.returncode == 0, done.stdout + done.stderr
+    library = moved / MPC_LIBRARY_NAME
+    assert library.is_file()
+    pairs, _ = _replay(library, hopping_events)
+    worst, counts = _compare(pairs)
+    assert counts["solves"] > 500 and worst < 1e-8, (worst, counts)
