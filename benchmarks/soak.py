@@ -12,7 +12,9 @@ Per run it reports: fell or not; the RSS growth between the end of the first
 simulated minute (half the run if shorter) and the end, and the same minus the bytes of the log rows
 kept in that time (what would be a leak); per hop (touchdown to touchdown)
 the apex height above the ground and the period, their mean and standard
-deviation over the first and the last simulated minute, and the drift (last
+deviation over the first simulated minute after 3 s of settling from the
+initial drop and over the last minute (half of what remains, for shorter
+runs), and the drift (last
 minus first mean) in units of the pooled standard deviation; on the
 multibody plant the largest loop-closure residual. `check(result)` lists the
 criteria that failed (no fall; drift of apex and period below one pooled
@@ -45,6 +47,7 @@ from hopopt.sim import simulate  # noqa: E402
 
 LOG_EVERY = 5
 LEAK_LIMIT_BYTES = 20e6
+SETTLE_S = 3.0  # s: the initial drop and the first hops settle; hop statistics start after it
 CLOSURE_LIMIT_M = 1e-6
 
 
@@ -108,15 +111,18 @@ def soak(plant: str = "srb", minutes: float = 10.0, controller: str = "hfa-onboa
     touchdowns = np.array(hop_touchdowns(log))
     periods, period_times = np.diff(touchdowns), touchdowns[1:]
     end = float(result.meta["simulated_s"])
-    window = min(60.0, end / 2)
+    # Hop statistics from the end of the settling after the initial drop: the first window starts there.
+    settle = min(SETTLE_S, end / 4)
+    window = min(60.0, (end - settle) / 2)
 
     def split(values, times):
-        return _window_stats(values[times < window]), _window_stats(values[times >= end - window])
+        first = (times >= settle) & (times < settle + window)
+        return _window_stats(values[first]), _window_stats(values[times >= end - window])
 
     apex_first, apex_last = split(apexes, apex_times)
     period_first, period_last = split(periods, period_times)
     samples = np.array(sampler.samples, dtype=float)
-    after_first = samples[samples[:, 0] >= window]  # memory from the end of the first minute (or half the run)
+    after_first = samples[samples[:, 0] >= settle + window]  # memory from the end of the first window
     rss_growth = float(after_first[-1, 1] - after_first[0, 1]) if len(after_first) >= 2 else 0.0
     rows_kept = int(np.sum(t >= (after_first[0, 0] if len(after_first) else end)))
     row_bytes = sum(log[name][0].nbytes for name in log.names) if len(log) else 0

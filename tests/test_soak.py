@@ -1,8 +1,8 @@
-"""Soak, reduced: 2 simulated minutes on the SRB plant with the onboard twin, 30 s on the multibody plant.
+"""Soak, full length: 10 simulated minutes on the SRB plant with the onboard twin, 1 minute on the multibody plant.
 
-The full soak (10 minutes and 1 minute) is `benchmarks/soak.py`; its numbers
-are in the README. Criteria (`check`): no fall, the per-hop apex height and
-period of the last minute within one pooled standard deviation of the first
+The same as `python benchmarks/soak.py` (whose numbers are in the README);
+both fit in CI (about 30 s and 15 s on an idle 2-core machine). Criteria (`check`): no fall, the per-hop apex height and
+period of the last minute within one pooled standard deviation of the first (after 3 s of settling)
 (no drift beyond their scatter), resident memory after the first minute
 growing no more than the log rows kept plus 20 MB, loop-closure residual of
 the multibody plant below 1e-6 m.
@@ -24,7 +24,7 @@ def soak():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("plant, minutes", [("srb", 2.0), ("multibody", 0.5)])
+@pytest.mark.parametrize("plant, minutes", [("srb", 10.0), ("multibody", 1.0)])
 def test_soak_hops_in_place_without_drift_or_leak(soak, plant, minutes):
     result = soak["soak"](plant, minutes)
     assert soak["check"](result) == [], result

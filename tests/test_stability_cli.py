@@ -15,7 +15,9 @@ from hopopt.params import with_gain_reading
 
 
 def _error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip()
+    # A first-use compile (a new parameter set) says so on its own line; the error is the one other line.
+    lines = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("compiling ")]
+    err = "\n".join(lines)
     assert "Traceback" not in err
     assert err.count("\n") == 0, err
     return err
