@@ -2,7 +2,7 @@
 
 Targets (the simulator issue): at least 5x on the SRB plant with the Python
 HFA, 20x on the SRB plant with the onboard twin (the generated C HFA) in the
-loop, 1x on the multibody plant. The real-time factor is simulated time over
+loop, 5x on the multibody plant (issue 13; 1x before its compiled step). The real-time factor is simulated time over
 the wall time of the sampled-data loop and the log's assembly (plant and
 controller construction excluded; a warm-up run builds and caches the
 compiled functions first). A run that falls ends early; its factor is over
@@ -28,7 +28,7 @@ from hopopt.benchmarking import header_line, machine_block  # noqa: E402
 from hopopt.params import load  # noqa: E402
 from hopopt.sim import simulate  # noqa: E402
 
-TARGETS = {"srb": 5.0, "srb_onboard": 20.0, "multibody": 1.0}
+TARGETS = {"srb": 5.0, "srb_onboard": 20.0, "multibody": 5.0}
 
 
 def _controller(kind: str, params):
