@@ -42,29 +42,8 @@ from hopopt.mpc.loop import DIAGNOSTIC_KEYS
 from hopopt.mpc.settings import load_settings, with_overrides
 from hopopt.sim import simulate
 from hopopt.timing import ZERO_TIMING, load_timing
+from test_mpc_convex import SCENARIO
 
-HOP_SCENARIO = """
-name = "hop_in_place"
-description = "flat rigid floor, zero command, a small initial tilt"
-duration_s = 3.0
-seed = 0
-sensing = "ideal"
-
-[initial]
-position_xy_m = [0.0, 0.0]
-velocity_mps = [0.0, 0.0, 0.0]
-rpy_deg = [4.0, -3.0, 0.0]
-
-[command]
-t_s = [0.0]
-v_x_mps = [0.0]
-v_y_mps = [0.0]
-
-[[terrain]]
-name = "floor"
-law = "rigid"
-mu = 0.8
-"""
 
 # Infeasible stance QPs: the normal force bound is beyond what the hip torques allow.
 INFEASIBLE = {"constraints.f_z_min": 400.0}
@@ -73,7 +52,7 @@ INFEASIBLE = {"constraints.f_z_min": 400.0}
 @pytest.fixture(scope="session")
 def hop_scenario(tmp_path_factory):
     path = tmp_path_factory.mktemp("mpc_scenario") / "hop.toml"
-    path.write_text(HOP_SCENARIO)
+    path.write_text(SCENARIO)  # the MPC tests' hop in place (every run here gives its duration)
     return str(path)
 
 
