@@ -148,7 +148,8 @@ class MPCBuildResult:
     elapsed_s: float
 
 
-def _check(params, settings) -> tuple[Params, MPCSettings]:
+def check_arguments(params, settings) -> tuple[Params, MPCSettings]:
+    """(params, settings) checked for an MPC export or twin: types, the packaged settings for None, `check_supported`."""
     if not isinstance(params, Params):
         raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
     settings = load_settings() if settings is None else settings
@@ -243,7 +244,7 @@ def _layouts(settings: MPCSettings) -> dict[int, list[bool]]:
 
 def mpc_functions(params: Params, settings: MPCSettings | None = None) -> dict[str, ca.Function]:
     """The SX / MX Functions the Python convex MPC evaluates, by exported name (built as the controller builds them)."""
-    params, settings = _check(params, settings)
+    params, settings = check_arguments(params, settings)
     planner = HFAPlanner(params)
     functions = {name: planner.functions[name] for name in MPC_FUNCTION_NAMES[1:5]}
     functions["hfa_phase_transition"] = PhaseMachine(params).functions["hfa_phase_transition"]
@@ -572,7 +573,7 @@ class _Rendered:
 
 def render_mpc_sources(params: Params, settings: MPCSettings | None = None) -> _Rendered:
     """Every exported file but the README and the copied headers, as text, with the fingerprint."""
-    params, settings = _check(params, settings)
+    params, settings = check_arguments(params, settings)
     functions = mpc_functions(params, settings)
     generator = ca.CodeGenerator(f"{MPC_GENERATED_NAME}.c", {"with_header": True})
     for name in MPC_FUNCTION_NAMES:
@@ -613,7 +614,7 @@ def _say(verbose: bool):
 
 def export_mpc(params: Params, out_dir, settings: MPCSettings | None = None, *, verbose: bool = False) -> MPCExportResult:
     """Write the self-contained onboard MPC folder into `out_dir` (created if needed; module docstring)."""
-    params, settings = _check(params, settings)
+    params, settings = check_arguments(params, settings)
     if not isinstance(verbose, bool):
         raise TypeError(f"verbose must be a bool (got {type(verbose).__name__})")
     if not isinstance(out_dir, (str, Path)):

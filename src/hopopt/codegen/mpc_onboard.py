@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hopopt.codegen.mpc_export import MPC_LIBRARY_NAME, build_mpc, check_supported, export_mpc, mpc_fingerprint
+from hopopt.codegen.mpc_export import MPC_LIBRARY_NAME, build_mpc, check_arguments, export_mpc, mpc_fingerprint
 from hopopt.codegen.onboard import _announce, default_cache_dir
 from hopopt.interface import Actuation, Command, StateEstimate
 from hopopt.mpc.loop import DIAGNOSTIC_KEYS, DIAGNOSTIC_UNITS
-from hopopt.mpc.settings import MPCSettings, load_settings
+from hopopt.mpc.settings import MPCSettings
 from hopopt.params import Params
 from hopopt.timing import ComputeClock, ComputeTiming, load_timing
 
@@ -266,12 +266,7 @@ class OnboardMPCController:
     diagnostic_units = DIAGNOSTIC_UNITS
 
     def __init__(self, params: Params, settings: MPCSettings | None = None, timing: ComputeTiming | None = None, build_dir=None):
-        if not isinstance(params, Params):
-            raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
-        settings = load_settings() if settings is None else settings
-        if not isinstance(settings, MPCSettings):
-            raise TypeError(f"settings must be MPCSettings (got {type(settings).__name__})")
-        check_supported(settings)
+        params, settings = check_arguments(params, settings)
         self.params = params
         self.settings = settings
         self.timing = load_timing(self.timing_name) if timing is None else timing
