@@ -17,6 +17,7 @@ CONTROLLERS = ("hfa", "hfa-onboard", "mpc", "mpc-onboard", "nmpc", "nmpc-onboard
 PLANTS = ("srb", "multibody")
 SENSING = ("ideal", "realistic")
 TIMING_PREFIX = "timing."
+SHADOW_TWIN = "shadow_twin"  # override: run the controller's twin beside it, both timed (hopopt.shadow)
 
 
 def _is_import_path(name: str) -> bool:
@@ -35,7 +36,10 @@ class ControllerSpec:
     zero). overrides: `(dotted_path, value)` pairs: `timing.<key>` for the
     built-ins' timing models (`timing.mode`, `timing.solve.median_ms`, ...),
     and for the MPC baselines any `configs/mpc.toml` field
-    (`loop.solve_rate_hz`). propellers_enabled=False builds the HFA leg-only.
+    (`loop.solve_rate_hz`); `shadow_twin` (True/False) for a built-in with an
+    onboard twin (`hopopt.shadow.TWINS`): the twin is stepped beside it on
+    the same ticks and both are timed (`ShadowedController`, what `hopopt
+    compare` uses). propellers_enabled=False builds the HFA leg-only.
     `check()` raises ValueError naming the bad key or the bad import path.
     """
 
@@ -64,8 +68,30 @@ class ControllerSpec:
 
     def _split(self) -> tuple[dict, dict]:
         timing = {k[len(TIMING_PREFIX):]: v for k, v in self.overrides if k.startswith(TIMING_PREFIX)}
-        settings = {k: v for k, v in self.overrides if not k.startswith(TIMING_PREFIX)}
+        settings = {k: v for k, v in self.overrides if not k.startswith(TIMING_PREFIX) and k != SHADOW_TWIN}
         return timing, settings
+
+    @property
+    def shadow_twin(self) -> str | None:
+        """The twin to step beside this controller (the `shadow_twin` override), None without one.
+
+        Raises ValueError for a value that is not True/False, or for a
+        controller without a twin.
+        """
+        from hopopt.shadow import twin_of
+
+        values = [v for k, v in self.overrides if k == SHADOW_TWIN]
+        if not values:
+            return None
+        value = values[-1]
+        if not isinstance(value, bool):
+            raise ValueError(f"controller {self.name}: {SHADOW_TWIN} must be true or false (got {value!r})")
+        if not value:
+            return None
+        twin = twin_of(self.name)
+        if twin is None:
+            raise ValueError(f"controller {self.name}: {SHADOW_TWIN}: it has no onboard twin (twins: hfa, mpc, nmpc and their -onboard builds)")
+        return twin
 
     def timing(self):
         """The built-in controller's `ComputeTiming` with the timing overrides applied (None for an import path)."""
@@ -113,13 +139,26 @@ class ControllerSpec:
         if self.builtin:
             self.timing()
             self.settings()
+            self.shadow_twin
         else:
+            if any(k == SHADOW_TWIN for k, _ in self.overrides):
+                raise ValueError(f"controller {self.name}: {SHADOW_TWIN} is only for the built-in controllers with a twin")
             self.settings()
             self.factory()
 
     def __call__(self, params: Params) -> Controller:
         if self.builtin:
-            return make_controller(self.name, params, self.propellers_enabled, settings=self.settings(), timing=self.timing())
+            settings, timing = self.settings(), self.timing()
+            controller = make_controller(self.name, params, self.propellers_enabled, settings=settings, timing=timing)
+            twin = self.shadow_twin
+            if twin is None:
+                return controller
+            from hopopt.shadow import ShadowedController
+
+            # The twin with the driver's settings and timing: the same solve-latency model, so
+            # its plans arrive at the same ticks (its clock is a copy of the driver's).
+            shadow = make_controller(twin, params, self.propellers_enabled, settings=settings, timing=timing)
+            return ShadowedController(controller, self.name, shadow, twin)
         controller = self.factory()(params)
         if not isinstance(controller, Controller):
             raise ValueError(
@@ -340,10 +379,17 @@ def compare(
     workers: int = 0,
     scheduler: str | None = None,
     keep_logs: bool = False,
+    twin_timing: bool = True,
 ) -> list[dict]:
     """Run every controller on identical scenario, plant, sensing, seeds and timing mode; write compare.json/.md and figures.
 
     keep_logs: also keep every run's log as out_dir/logs/CONTROLLER_seedN/log.npz (`compare_runs`).
+    twin_timing: run every controller that has a twin (`hopopt.shadow.TWINS`)
+    with the twin stepped beside it on the same ticks, so that each row has
+    the Python and the onboard compute measured in the same run (not in
+    wallclock timing mode, where the shadow would count in the latency). A
+    twin that cannot be built here (no compiler, an unsupported setting) is
+    left out with a one-line note, and its row says why (`twin_note`).
 
     The runs go through the sweep engine (`hopopt.sweep`): the seeds are a
     one-axis sweep per controller. workers=0 runs them in this process; N > 0
@@ -371,6 +417,12 @@ def compare(
         data["duration_s"] = float(duration)
     if timing is not None:
         data["fixed"] = {"controller.timing.mode": timing}
+    if not isinstance(twin_timing, bool):
+        raise ValueError(f"twin_timing must be True or False (got {twin_timing!r})")
+    twin_notes = _shadow_twins(controllers, params, timing) if twin_timing else {}
+    shadowed = [name for name, note in twin_notes.items() if note is None]
+    if shadowed:
+        data["controller_settings"] = {name: {SHADOW_TWIN: True} for name in shadowed}
     points = spec_from_dict(data, default_name="compare", params=params).points(keep_logs=True)
     try:
         rows = run_points(points, workers=workers, scheduler=scheduler, progress=progress)
@@ -383,9 +435,42 @@ def compare(
             raise ValueError(f"{row['controller']}, seed {row['seed']}: the run failed: {row.get('error')}")
         results[row["controller"]].append(row["log"])
     out = Path(out_dir)
-    table = compare_runs(results, out, keep_logs=keep_logs)
+    table = compare_runs(results, out, keep_logs=keep_logs, twin_notes=twin_notes)
     write_json_atomically(out / "params.json", params_record(params))
     return table
+
+
+def _shadow_twins(controllers: list[str], params: Params, timing: str | None) -> dict[str, str | None]:
+    """{controller: None if its twin will be stepped beside it, else why not} for the controllers with a twin.
+
+    Each twin is built once here, before any run, so that a build failure
+    is a note rather than a failed comparison, and the compile cache is warm
+    for every run (and worker).
+    """
+    import sys
+
+    from hopopt.shadow import twin_of
+
+    notes: dict[str, str | None] = {}
+    for name in controllers:
+        twin = twin_of(name)
+        if twin is None:
+            continue
+        spec = ControllerSpec(name)
+        mode = timing if timing is not None else spec.timing().mode
+        if mode == "wallclock":
+            notes[name] = f"{twin} not timed beside it: wallclock timing mode (its compute would count in the loop's latency)"
+            continue
+        try:
+            make_controller(twin, params, settings=spec.settings(), timing=spec.timing())
+        except (RuntimeError, ValueError, OSError) as err:  # BuildError, OnboardError, a refused setting
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            notes[name] = f"{twin} not timed beside it: it could not be built here ({first})"
+        else:
+            notes[name] = None
+        if notes[name] is not None:
+            print(f"compare: {name}: {notes[name]}", file=sys.stderr, flush=True)
+    return notes
 
 
 class ComparisonInterrupted(KeyboardInterrupt):
