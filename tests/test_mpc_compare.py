@@ -50,7 +50,7 @@ def test_compare_writes_both_files_with_all_three_rows(runs, tmp_path):
         results = runs[row["controller"]]
         assert row["hops"] == sum(len(hop_touchdowns(r.log)) for r in results) >= 2
         assert row["runs_survived"] == sum(not r.log.meta["fell"] for r in results)
-    table = (tmp_path / "compare.md").read_text()
+    table = (tmp_path / "compare.md").read_text().split("## Compute per tick")[0]  # the first table
     lines = [line for line in table.splitlines() if line.startswith("| ")]
     assert len(lines) == 1 + 3  # header + one row per controller
     for name in ("hfa", "mpc", "nmpc"):

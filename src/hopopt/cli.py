@@ -144,7 +144,8 @@ def _compare(args) -> int:
         try:
             rows = compare(args.scenario, controllers, load(args.config), out, plant=args.plant, sensing=args.sensing,
                            seeds=parse_seeds(args.seeds), duration=args.duration, progress=not args.no_progress,
-                           timing=args.timing, workers=args.workers, scheduler=args.scheduler, keep_logs=args.keep_logs)
+                           timing=args.timing, workers=args.workers, scheduler=args.scheduler, keep_logs=args.keep_logs,
+                           twin_timing=not args.no_twin_timing)
         except ComparisonInterrupted as stop:
             name = signals["received"] or "SIGINT"
             print(f"interrupted by {name} after {stop.finished} of {stop.total} runs: wrote the finished runs to "
@@ -315,6 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--scheduler", default=None, help="tcp://HOST:PORT of a running Dask scheduler instead")
     p_cmp.add_argument("--keep-logs", action="store_true",
                        help="also keep every run's log as OUT/logs/CONTROLLER_seedN/log.npz (for `hopopt animate` and re-plotting)")
+    p_cmp.add_argument("--no-twin-timing", action="store_true",
+                       help="do not step each controller's onboard (or Python) twin beside it; by default hfa, mpc, nmpc "
+                            "and their -onboard builds are timed in both implementations on the same ticks")
     p_cmp.add_argument("--config", default=None, metavar="FILE", help="parameter TOML file (default: the packaged pro_omega2.toml)")
     p_cmp.set_defaults(func=_compare)
 

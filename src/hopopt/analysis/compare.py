@@ -46,9 +46,23 @@ motion, the controller's own wall-clock time for the compute figures):
   over all runs;
 * measured on the machine that ran the comparison (`wall_` prefix; not used
   by the loop in modeled mode): `wall_compute_us_median`,
-  `wall_compute_us_p99` (wall time of `controller.step`),
+  `wall_compute_us_p99` (wall time of the controller's own `step`),
   `wall_deadline_misses` (ticks above the paper's 2 ms period,
-  `DEADLINE_US`), `wall_solve_us_median`, `wall_solve_us_p99`.
+  `DEADLINE_US`), `wall_solve_us_median`, `wall_solve_us_p99`;
+* compute per tick of each implementation, measured in the same runs: a
+  controller with an onboard twin is run with the twin stepped beside it on
+  the same ticks (`hopopt.shadow`), so `wall_python_compute_us_*` (the Python
+  `step`) and `wall_onboard_compute_us_*` (the C/C++ step's own clock for
+  `hfa-onboard` and `mpc-onboard`; for `nmpc-onboard`, whose problem set-up
+  stays in Python, its whole `step`) are over the same ticks, with
+  `_median`, `_p99` and `_mean` (the mean is the CPU budget: a predictive
+  controller's solve ticks and plan ticks differ by 100x);
+  `wall_onboard_call_us_median` is the onboard step as called from Python
+  (ctypes included); `wall_onboard_speedup` = Python mean / onboard mean;
+  `twin_tau_deviation_max_Nm`, `twin_thrust_deviation_max_N`: the largest
+  difference between the two implementations' actuation over the runs; the
+  `*_implementation` keys name which is which; a controller without a twin
+  (or whose twin was not run, `twin_note` says why) has only its own side.
 """
 
 from __future__ import annotations
@@ -67,7 +81,7 @@ from hopopt.fileio import write_bytes_atomically
 from hopopt.sim.log import RunLog
 
 __all__ = [
-    "compare_runs", "ROW_KEYS", "DEADLINE_US", "row_for_runs", "markdown_table", "seed_statistics", "SeedStatistics",
+    "compare_runs", "ROW_KEYS", "compute_table", "DEADLINE_US", "row_for_runs", "markdown_table", "seed_statistics", "SeedStatistics",
     "draw_seed_figure", "FIGURE_PANELS",
 ]  # fmt: skip
 
@@ -81,8 +95,14 @@ ROW_KEYS = (
     "timing_mode", "compute_latency_us_median", "compute_latency_us_p99", "late_ticks",
     "solve_latency_ms_median", "solve_latency_ms_p99", "late_solutions", "solver_failures", "fallback_ticks",
     "wall_compute_us_median", "wall_compute_us_p99", "wall_deadline_misses", "wall_solve_us_median", "wall_solve_us_p99",
+    "python_implementation", "wall_python_compute_us_median", "wall_python_compute_us_p99", "wall_python_compute_us_mean",
+    "onboard_implementation", "wall_onboard_compute_us_median", "wall_onboard_compute_us_p99", "wall_onboard_compute_us_mean",
+    "wall_onboard_call_us_median", "wall_onboard_speedup", "twin_tau_deviation_max_Nm", "twin_thrust_deviation_max_N", "twin_note",
     "fall_reasons", "scenario", "plant", "sensing", "seeds",
 )  # fmt: skip
+ONBOARD_SUFFIX = "-onboard"  # the onboard twins' names: hfa-onboard, mpc-onboard, nmpc-onboard
+# The onboard step's own clock in its diagnostics (as hopopt.shadow.NATIVE_TIME_KEYS).
+_NATIVE_TIME_KEYS = {"hfa-onboard": "diag_wall_step_time_us", "mpc-onboard": "diag_wall_compute_time_us"}
 
 
 def _log_of(run) -> RunLog:
@@ -115,6 +135,8 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
         raise ValueError(f"controller {name!r}: no runs")
     disk_area = math.pi * rotor_radius_m**2
     roll_all, pitch_all, verr_all, step_all, solve_all, latency_all, solve_latency_all = [], [], [], [], [], [], []
+    implementation_all: dict[str, list[np.ndarray]] = {}  # "python" / "onboard" / "call" -> per-run tick times (us)
+    deviation: dict[str, float] = {}
     hops = survived = 0
     counts = {"late_ticks": 0, "late_solutions": 0, "solver_failures": 0, "fallback_ticks": 0}
     modes = set()
@@ -135,7 +157,16 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
             roll_min, roll_max = min(roll_min, roll.min()), max(roll_max, roll.max())
             pitch_min, pitch_max = min(pitch_min, pitch.min()), max(pitch_max, pitch.max())
         verr_all.append(np.linalg.norm(log["v"][:, 0:2] - log["cmd_v_xy"], axis=1))
-        step_all.append(log["wall_controller_step_us"])
+        sides = _implementation_times(name, log)
+        for side, times in sides.items():
+            implementation_all.setdefault(side, []).append(times)
+        if "diag_wall_python_step_us" in log:  # shadowed: the loop timed both twins; the controller's own step
+            step_all.append(sides["call"] if name.endswith(ONBOARD_SUFFIX) else sides["python"])
+        else:
+            step_all.append(log["wall_controller_step_us"])
+        for key in ("diag_twin_tau_deviation", "diag_twin_thrust_deviation"):
+            if key in log and len(log):
+                deviation[key] = max(deviation.get(key, 0.0), float(np.max(log[key])))
         latency_all.append(log["compute_latency_s"] * 1e6)
         if "diag_solve_latency_s" in log and "diag_solved_this_tick" in log:
             solved = log["diag_solved_this_tick"] > 0
@@ -168,6 +199,10 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
     solve_latency = np.concatenate(solve_latency_all) if solve_latency_all else np.zeros(0)
     misses = int(np.sum(steps > DEADLINE_US))
     first = logs[0].meta
+    implementation = {side: np.concatenate(times) for side, times in implementation_all.items() if len(times) == n}
+    python_mean = float(np.mean(implementation["python"])) if implementation.get("python", np.zeros(0)).size else None
+    onboard_mean = float(np.mean(implementation["onboard"])) if implementation.get("onboard", np.zeros(0)).size else None
+    python_name, onboard_name = _implementation_names(name)
     return {
         "controller": name,
         "runs": n,
@@ -198,12 +233,51 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
         "wall_deadline_misses": misses,
         "wall_solve_us_median": _quantile(solves, 50),
         "wall_solve_us_p99": _quantile(solves, 99),
+        "python_implementation": python_name if "python" in implementation else None,
+        "wall_python_compute_us_median": _quantile(implementation.get("python", np.zeros(0)), 50),
+        "wall_python_compute_us_p99": _quantile(implementation.get("python", np.zeros(0)), 99),
+        "wall_python_compute_us_mean": python_mean,
+        "onboard_implementation": onboard_name if "onboard" in implementation else None,
+        "wall_onboard_compute_us_median": _quantile(implementation.get("onboard", np.zeros(0)), 50),
+        "wall_onboard_compute_us_p99": _quantile(implementation.get("onboard", np.zeros(0)), 99),
+        "wall_onboard_compute_us_mean": onboard_mean,
+        "wall_onboard_call_us_median": _quantile(implementation.get("call", np.zeros(0)), 50),
+        "wall_onboard_speedup": python_mean / onboard_mean if python_mean is not None and onboard_mean else None,
+        "twin_tau_deviation_max_Nm": deviation.get("diag_twin_tau_deviation"),
+        "twin_thrust_deviation_max_N": deviation.get("diag_twin_thrust_deviation"),
+        "twin_note": None,
         "fall_reasons": reasons,
         "scenario": first.get("scenario"),
         "plant": first.get("plant"),
         "sensing": first.get("sensing"),
         "seeds": [log.meta.get("seed") for log in logs],
     }
+
+
+def _implementation_names(name: str) -> tuple[str, str | None]:
+    """(Python name, onboard name) of a controller and its twin; an import path or nmpc-full has no onboard name."""
+    if name.endswith(ONBOARD_SUFFIX):
+        return name[: -len(ONBOARD_SUFFIX)], name
+    if name in ("hfa", "mpc", "nmpc"):
+        return name, name + ONBOARD_SUFFIX
+    return name, None
+
+
+def _implementation_times(name: str, log: RunLog) -> dict[str, np.ndarray]:
+    """Per-tick compute (us) of each implementation in one run: "python", "onboard", "call" (see the module docstring).
+
+    A shadowed run (`hopopt.shadow`) has both sides; otherwise the
+    controller's own side only: a Python controller's `step`, an onboard
+    one's native clock (and its `step` as the call).
+    """
+    if "diag_wall_python_step_us" in log:
+        return {"python": log["diag_wall_python_step_us"], "onboard": log["diag_wall_onboard_step_us"],
+                "call": log["diag_wall_onboard_call_us"]}  # fmt: skip
+    step = log["wall_controller_step_us"]
+    if name.endswith(ONBOARD_SUFFIX):
+        native = _NATIVE_TIME_KEYS.get(name)
+        return {"onboard": log[native] if native and native in log else step, "call": step}
+    return {"python": step}
 
 
 def _quantile(values: np.ndarray, q: float) -> float | None:
@@ -238,6 +312,41 @@ def markdown_table(rows: list[dict]) -> str:
     for row in rows:
         lines.append("| " + " | ".join(_fmt(row.get(key), digits) for _, key, digits in columns) + " |")
     return "\n".join(lines) + "\n"
+
+
+COMPUTE_TABLE_INTRO = (
+    "## Compute per tick: Python and onboard, measured in the same runs\n\n"
+    "Wall-clock time on the machine that ran this comparison, per control tick. A controller with an onboard twin "
+    "was run with the twin stepped beside it on the same ticks and the same inputs (`hopopt.shadow`: the named "
+    "controller drives the plant, the twin's output is only compared), so both columns are over the same ticks, "
+    "under the same load. *Python*: the Python controller's `step` (CasADi calls and ProxSuite through their Python "
+    "bindings). *Onboard*: the generated C/C++ step on its own clock (`hfa_step`, `mpc_step`, no ctypes); for "
+    "`nmpc-onboard` only the RTI step is C and the problem set-up stays Python, so its column is its whole `step`. "
+    "*Call*: the onboard step as called from Python (ctypes and the diagnostics included). The mean is the CPU "
+    "budget per tick (a predictive controller's solve ticks cost ~100x its other ticks, which the median hides); "
+    "speedup = Python mean / onboard mean. Max deviation: the largest difference between the two implementations' "
+    "torques (N m) and thrusts (N) over the runs.\n\n"
+)
+
+
+def compute_table(rows: list[dict]) -> str:
+    """The compute-per-tick table of compare.md (Python beside onboard, one row per controller), with its explanation."""
+    columns = [
+        ("controller", "controller", 0), ("Python", "python_implementation", 0),
+        ("Python median (us)", "wall_python_compute_us_median", 1), ("Python p99 (us)", "wall_python_compute_us_p99", 1),
+        ("Python mean (us)", "wall_python_compute_us_mean", 1), ("onboard", "onboard_implementation", 0),
+        ("onboard median (us)", "wall_onboard_compute_us_median", 1), ("onboard p99 (us)", "wall_onboard_compute_us_p99", 1),
+        ("onboard mean (us)", "wall_onboard_compute_us_mean", 1), ("call median (us)", "wall_onboard_call_us_median", 1),
+        ("speedup (mean)", "wall_onboard_speedup", 1), ("max dev. torque (N m)", "twin_tau_deviation_max_Nm", -1),
+        ("max dev. thrust (N)", "twin_thrust_deviation_max_N", -1),
+    ]  # fmt: skip
+    lines = [COMPUTE_TABLE_INTRO, "| " + " | ".join(c[0] for c in columns) + " |", "|" + "---|" * len(columns)]
+    for row in rows:
+        cells = [f"{row[key]:.1e}" if digits < 0 and row.get(key) is not None else _fmt(row.get(key), max(digits, 0))
+                 for _, key, digits in columns]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    notes = [f"* {row['controller']}: {row['twin_note']}" for row in rows if row.get("twin_note")]
+    return "\n".join(lines) + "\n" + ("\n" + "\n".join(notes) + "\n" if notes else "")
 
 
 def seed_statistics(logs: list[RunLog], values) -> SeedStatistics:
@@ -421,12 +530,15 @@ def _keep_logs(logs_by_name: dict[str, list[RunLog]], out_dir: Path) -> dict[str
 
 
 def compare_runs(
-    results_by_controller: dict, out_dir: str | Path, rotor_radius_m: float = 0.0635, keep_logs: bool = False
+    results_by_controller: dict, out_dir: str | Path, rotor_radius_m: float = 0.0635, keep_logs: bool = False,
+    twin_notes: dict | None = None,
 ) -> list[dict]:
     """Write compare.json, compare.md, attitude.png and velocity.png into out_dir; return the rows.
 
     keep_logs: also save every run's log as out_dir/logs/CONTROLLER_seedN/log.npz
     (each row then lists them under "logs", relative to out_dir).
+    twin_notes: {controller: why its twin was not run beside it, or None}
+    (`hopopt.experiment.compare`), copied into the rows' `twin_note`.
 
     results_by_controller: {controller name: [run, ...]} in the order the
     table should list them; every run of every controller must share the
@@ -466,6 +578,8 @@ def compare_runs(
     if not isinstance(keep_logs, bool):
         raise ValueError(f"keep_logs must be True or False (got {keep_logs!r})")
     rows = [row_for_runs(name, logs, rotor_radius_m) for name, logs in logs_by_name.items()]
+    for row in rows:
+        row["twin_note"] = (twin_notes or {}).get(row["controller"])
     if keep_logs:
         kept = _keep_logs(logs_by_name, out)
         for row in rows:
@@ -479,8 +593,9 @@ def compare_runs(
         "solve latencies the loop used (`hopopt.timing`: seeded draws of each controller's latency model in modeled "
         "mode, so the table is the same on any machine; measured in wallclock mode); fallback ticks ran a fallback "
         "(a failed or late solve, a stance tick before the touchdown plan arrived, a late tick). The wall compute "
-        "column is `controller.step` measured on the machine that ran this, for information.\n\n"
+        "column is the controller's own `step` measured on the machine that ran this, for information.\n\n"
     )
-    write_bytes_atomically(out / "compare.md", (header + markdown_table(rows)).encode())
+    text = header + markdown_table(rows) + "\n" + compute_table(rows)
+    write_bytes_atomically(out / "compare.md", text.encode())
     _seed_figures(logs_by_name, out)
     return rows
