@@ -15,7 +15,9 @@ solve time and of the whole `step()` (every tick). With `--json PATH` the
 numbers are written as JSON with the keys `convex`, `convex_onboard` (the
 convex MPC's C/C++ twin, `hopopt codegen --controller mpc`; with
 `speedup_vs_convex`, the ratio of the two medians of this run), `nmpc_full`,
-`nmpc_rti`, each holding `median_ms`, `p99_ms` (per solve) and `horizon_s`
+`nmpc_rti`, `nmpc_rti_onboard` (`nmpc-onboard`: the RTI step generated to C
+from the same `sqpmethod`, the problem set-up still in Python; with
+`speedup_vs_nmpc_rti`), each holding `median_ms`, `p99_ms` (per solve) and `horizon_s`
 (median horizon of the solves) plus the per-tick figures.
 
 Targets on the 2-core machine (horizon covering one full hop): convex MPC
@@ -48,7 +50,7 @@ from hopopt import params as hopopt_params  # noqa: E402
 from hopopt.benchmarking import header_line, machine_block  # noqa: E402
 from hopopt.mpc import make_controller  # noqa: E402
 from hopopt.mpc.settings import load_settings, with_overrides  # noqa: E402
-from hopopt.sim import simulate
+from hopopt.sim import simulate  # noqa: E402
 from hopopt.timing import ZERO_TIMING  # noqa: E402
 
 SCENARIO = """
@@ -74,7 +76,8 @@ law = "rigid"
 mu = 0.8
 """
 
-VARIANTS = {"convex": "mpc", "convex_onboard": "mpc-onboard", "nmpc_full": "nmpc_full", "nmpc_rti": "nmpc_rti"}
+VARIANTS = {"convex": "mpc", "convex_onboard": "mpc-onboard", "nmpc_full": "nmpc_full", "nmpc_rti": "nmpc_rti",
+            "nmpc_rti_onboard": "nmpc-onboard"}  # fmt: skip
 
 
 def measure(key: str, params, settings, scenario: Path, duration: float) -> dict:
@@ -84,6 +87,11 @@ def measure(key: str, params, settings, scenario: Path, duration: float) -> dict
         from hopopt.codegen.mpc_onboard import OnboardMPCController
 
         controller = OnboardMPCController(params, settings, timing=ZERO_TIMING)
+    elif key == "nmpc_rti_onboard":
+        # The NMPC whose RTI step is the generated C (hopopt.codegen.nmpc_export), built on first use.
+        from hopopt.codegen.nmpc_export import OnboardNMPCController
+
+        controller = OnboardNMPCController(params, settings, timing=ZERO_TIMING)
     else:
         controller = make_controller(VARIANTS[key], params, settings, timing=ZERO_TIMING)
     result = simulate(params, str(scenario), controller, plant="srb", duration=duration, progress=False)
@@ -122,7 +130,7 @@ def measure(key: str, params, settings, scenario: Path, duration: float) -> dict
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=2.0, help="simulated seconds per baseline (default 2)")
-    parser.add_argument("--only", default=",".join(VARIANTS), help="comma-separated subset of convex,convex_onboard,nmpc_full,nmpc_rti")
+    parser.add_argument("--only", default=",".join(VARIANTS), help="comma-separated subset of " + ",".join(VARIANTS))
     parser.add_argument("--json", default=None, help="write the numbers to this JSON file")
     args = parser.parse_args(argv)
     keys = [k.strip() for k in args.only.split(",") if k.strip()]
@@ -145,21 +153,22 @@ def main(argv: list[str] | None = None) -> int:
         scenario.write_text(SCENARIO)
         for key in keys:
             results[key] = measure(key, params, settings, scenario, args.duration)
-    header = f"{'baseline':<10} {'solves':>6} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'tick med':>9} {'tick p99':>9} {'>2ms':>6} {'horizon s (min-max)':>22} {'iters':>6}"
+    header = f"{'baseline':<16} {'solves':>6} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'tick med':>9} {'tick p99':>9} {'>2ms':>6} {'horizon s (min-max)':>22} {'iters':>6}"
     print(header)
     print("-" * len(header))
     for key, r in results.items():
-        print(f"{key:<10} {r['solves']:>6} {r['median_ms']:>10.3f} {r['p99_ms']:>8.3f} {r['max_ms']:>8.2f} "
+        print(f"{key:<16} {r['solves']:>6} {r['median_ms']:>10.3f} {r['p99_ms']:>8.3f} {r['max_ms']:>8.2f} "
               f"{r['tick_median_ms']:>9.3f} {r['tick_p99_ms']:>9.3f} {r['ticks_over_2ms']:>6} "
               f"{r['horizon_s']:>8.3f} ({r['horizon_min_s']:.3f}-{r['horizon_max_s']:.3f}) {r['iterations_median']:>6.0f}"
               + ("  FELL" if r["fell"] else ""))  # fmt: skip
     targets = {"convex": 2.0, "convex_onboard": 0.5, "nmpc_rti": 10.0}
-    if "convex" in results and "convex_onboard" in results:
-        # Measured in this run, one after the other on the same machine and load.
-        ratio = results["convex"]["median_ms"] / results["convex_onboard"]["median_ms"]
-        results["convex_onboard"]["speedup_vs_convex"] = ratio
-        print(f"convex_onboard: median solve {ratio:.2f}x faster than the Python convex MPC in this run (target >= 3x)")
-    print(f"{'':<10} hold ticks (no solve): " + ", ".join(
+    for onboard, python, target in (("convex_onboard", "convex", " (target >= 3x)"), ("nmpc_rti_onboard", "nmpc_rti", "")):
+        if python in results and onboard in results:
+            # Measured in this run, one after the other on the same machine and load.
+            ratio = results[python]["median_ms"] / results[onboard]["median_ms"]
+            results[onboard][f"speedup_vs_{python}"] = ratio
+            print(f"{onboard}: median solve {ratio:.2f}x faster than {python} in this run{target}")
+    print(f"{'':<16} hold ticks (no solve): " + ", ".join(
         f"{k} {r['hold_tick_median_ms']:.3f} / {r['hold_tick_p99_ms']:.3f} ms" for k, r in results.items()) + " (median / p99)")
     for key, target in targets.items():
         if key in results:
