@@ -145,3 +145,15 @@ def test_cli_compare_takes_no_twin_timing():
 
     assert build_parser().parse_args(["compare", "indoor", "--no-twin-timing"]).no_twin_timing is True
     assert build_parser().parse_args(["compare", "indoor"]).no_twin_timing is False
+
+
+def test_a_failing_shadow_is_named(params):
+    from hopopt.interface import Command, StateEstimate
+
+    shadowed = ControllerSpec("hfa", (("shadow_twin", True),))(params)
+    estimate = StateEstimate(p=[0, 0, 0.7], v=np.zeros(3), R=np.eye(3), omega=np.zeros(3), q=np.zeros(3), qd=np.zeros(3))
+    shadowed.reset(estimate)
+    shadowed.step(0.01, estimate, Command())
+    shadowed.driver.reset(estimate)  # the driver may go back in time now, the shadow may not
+    with pytest.raises(RuntimeError, match="shadow twin hfa-onboard of hfa failed at t=0.0 s: t must not decrease"):
+        shadowed.step(0.0, estimate, Command())

@@ -113,7 +113,10 @@ class ShadowedController:
         start = time.perf_counter()
         actuation = self.driver.step(t, estimate, command)
         middle = time.perf_counter()
-        twin = self.shadow.step(t, estimate, command)
+        try:
+            twin = self.shadow.step(t, estimate, command)
+        except Exception as err:  # name the shadow: the user asked for the driver, not for it
+            raise RuntimeError(f"the shadow twin {self.shadow_name} of {self.driver_name} failed at t={t!r} s: {err}") from err
         stop = time.perf_counter()
         driver_us, shadow_us = (middle - start) * 1e6, (stop - middle) * 1e6
         python_us, call_us = (driver_us, shadow_us) if self._driver_is_python else (shadow_us, driver_us)
