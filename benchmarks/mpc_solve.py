@@ -29,7 +29,12 @@ OpenBLAS is limited to one thread (`OPENBLAS_NUM_THREADS=1`, set before numpy
 is imported unless already set): on two shared cores its threads contend and
 make small dense products many times slower. Run as
 
-    python benchmarks/mpc_solve.py [--duration 2.0] [--json mpc_solve.json]
+    python benchmarks/mpc_solve.py [--duration 2.0] [--repeats 3] [--json mpc_solve.json]
+
+Each variant runs `--repeats` times, interleaved (the order reversed every
+other round); the figures are over the pooled solves of its runs
+(`median_ms_runs` lists the per-run medians), a speedup is the median of the
+per-round ratios (`speedup_vs_*_rounds` lists them).
 """
 
 from __future__ import annotations
@@ -81,6 +86,7 @@ VARIANTS = {"convex": "mpc", "convex_onboard": "mpc-onboard", "nmpc_full": "nmpc
 
 
 def measure(key: str, params, settings, scenario: Path, duration: float) -> dict:
+    """One closed-loop run of variant `key`: its per-solve and per-tick times (the keys of the JSON entries)."""
     # Synchronous (zero modeled latency): every plan is used on the tick it was solved, as measured here.
     if key == "convex_onboard":
         # The convex MPC's C/C++ twin (hopopt codegen --controller mpc), built for these settings on first use.
@@ -124,15 +130,43 @@ def measure(key: str, params, settings, scenario: Path, duration: float) -> dict
         "iterations_median": float(np.median(log["diag_solver_iterations"][solved])),
         "fell": bool(result.fell),
         "simulated_s": float(result.meta.get("simulated_s", duration)),
+        # the samples, for pooling over repeated runs (`pooled`; not written)
+        "_solve_ms": solve_ms, "_tick_ms": tick_ms, "_hold_ms": hold_ms,
+        "_hold_compute_ms": log["diag_wall_compute_time_us"][~solved] / 1e3,
     }
+
+
+def pooled(runs: list[dict]) -> dict:
+    """The runs of one variant as one entry: quantiles over every solve and tick of every run, the per-run medians beside."""
+    solve = np.concatenate([r.pop("_solve_ms") for r in runs])
+    tick = np.concatenate([r.pop("_tick_ms") for r in runs])
+    hold = np.concatenate([r.pop("_hold_ms") for r in runs])
+    hold_compute = np.concatenate([r.pop("_hold_compute_ms") for r in runs])
+    out = dict(runs[0])
+    out.update({
+        "median_ms": float(np.median(solve)), "p99_ms": float(np.percentile(solve, 99)), "max_ms": float(np.max(solve)),
+        "median_ms_runs": [r["median_ms"] for r in runs], "runs": len(runs),
+        "solves": int(solve.size), "solves_not_solved": sum(r["solves_not_solved"] for r in runs),
+        "tick_median_ms": float(np.median(tick)), "tick_p99_ms": float(np.percentile(tick, 99)),
+        "ticks_over_2ms": int(np.sum(tick > 2.0)), "ticks": int(tick.size),
+        "hold_tick_median_ms": float(np.median(hold)), "hold_tick_p99_ms": float(np.percentile(hold, 99)),
+        "hold_compute_median_ms": float(np.median(hold_compute)), "hold_compute_p99_ms": float(np.percentile(hold_compute, 99)),
+        "fell": any(r["fell"] for r in runs),
+    })  # fmt: skip
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=2.0, help="simulated seconds per baseline (default 2)")
     parser.add_argument("--only", default=",".join(VARIANTS), help="comma-separated subset of " + ",".join(VARIANTS))
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="runs per variant, interleaved (default 3): the figures are over the pooled solves, "
+                             "the speedups the median of the per-round ratios")
     parser.add_argument("--json", default=None, help="write the numbers to this JSON file")
     args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats must be at least 1 (got {args.repeats})")
     keys = [k.strip() for k in args.only.split(",") if k.strip()]
     unknown = [k for k in keys if k not in VARIANTS]
     if unknown:
@@ -147,12 +181,15 @@ def main(argv: list[str] | None = None) -> int:
           f"solves at {settings.loop.solve_rate_hz:g} Hz in a {settings.loop.rate_hz:g} Hz loop")
     print(f"NMPC: {settings.nmpc.transcription}, full = {settings.nmpc.full.solver} (tol {settings.nmpc.full.tolerance:g}), "
           f"RTI = sqpmethod + {settings.nmpc.rti.qpsol}, {settings.nmpc.rti.iterations} SQP step")
-    results = {}
+    rounds: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         scenario = Path(tmp) / "benchmark.toml"
         scenario.write_text(SCENARIO)
-        for key in keys:
-            results[key] = measure(key, params, settings, scenario, args.duration)
+        for round_index in range(args.repeats):
+            # Interleaved, the order turned each round: a load spike or a warm cache does not favour one variant.
+            order = keys if round_index % 2 == 0 else keys[::-1]
+            rounds.append({key: measure(key, params, settings, scenario, args.duration) for key in order})
+    results = {key: pooled([r[key] for r in rounds]) for key in keys}
     header = f"{'baseline':<16} {'solves':>6} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'tick med':>9} {'tick p99':>9} {'>2ms':>6} {'horizon s (min-max)':>22} {'iters':>6}"
     print(header)
     print("-" * len(header))
@@ -164,10 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     targets = {"convex": 2.0, "convex_onboard": 0.5, "nmpc_rti": 10.0}
     for onboard, python, target in (("convex_onboard", "convex", " (target >= 3x)"), ("nmpc_rti_onboard", "nmpc_rti", "")):
         if python in results and onboard in results:
-            # Measured in this run, one after the other on the same machine and load.
-            ratio = results[python]["median_ms"] / results[onboard]["median_ms"]
-            results[onboard][f"speedup_vs_{python}"] = ratio
-            print(f"{onboard}: median solve {ratio:.2f}x faster than {python} in this run{target}")
+            # Measured in this run, round by round on the same machine and load.
+            ratios = [r[python]["median_ms"] / r[onboard]["median_ms"] for r in rounds]
+            results[onboard][f"speedup_vs_{python}"] = float(np.median(ratios))
+            results[onboard][f"speedup_vs_{python}_rounds"] = ratios
+            print(f"{onboard}: median solve {np.median(ratios):.2f}x faster than {python} in this run "
+                  f"(median of {len(ratios)} rounds: {', '.join(f'{x:.2f}' for x in ratios)}){target}")
     print(f"{'':<16} hold ticks (no solve): " + ", ".join(
         f"{k} {r['hold_tick_median_ms']:.3f} / {r['hold_tick_p99_ms']:.3f} ms" for k, r in results.items()) + " (median / p99)")
     for key, target in targets.items():
