@@ -15,6 +15,7 @@ import os
 import sys
 from pathlib import Path
 
+from hopopt.analysis.compare import COMPUTE_TABLE_INTRO, compute_table
 from hopopt.experiment import compare, parse_seeds
 from hopopt.fileio import write_json_atomically, write_text_atomically
 from hopopt.params import load
@@ -52,9 +53,13 @@ def main(argv: list[str] | None = None) -> int:
             rows = compare(scenario, controllers, params, folder, plant=plant, seeds=seeds, duration=duration,
                            progress=not args.no_progress)  # fmt: skip
             everything[f"{scenario}_{plant}"] = rows
-            table = (folder / "compare.md").read_text().split("\n", 1)[1]  # drop its own title
+            # compare.md without its title and without the compute table's explanation (once, at the end)
+            table = (folder / "compare.md").read_text().split("\n", 1)[1].split("## Compute per tick")[0]
             sections += [f"## {scenario}, {plant} plant", "", table.strip(), "",
+                         "Compute per tick, Python beside onboard (same runs; see the end of this report):", "",
+                         compute_table(rows, intro=False).strip(), "",
                          f"Figures: `{folder.name}/attitude.png`, `{folder.name}/velocity.png`.", ""]  # fmt: skip
+    sections += [COMPUTE_TABLE_INTRO.strip(), ""]
     write_json_atomically(out / "report.json", everything)
     write_text_atomically(out / "report.md", "\n".join(sections))
     print(f"wrote {out / 'report.md'}")

@@ -75,7 +75,8 @@ def test_compare_hfa_mpc_reduced(tmp_path):
             assert row["runs_survived"] == row["runs"] - len(row["fall_reasons"])
             assert row["hops_per_run"] == pytest.approx(row["hops"] / row["runs"])
             assert row["timing_mode"] == "modeled"
-    assert report.count("| hfa |") == 4
+    assert report.count("| hfa | hfa |") == 4  # the compute table of each scenario: Python beside onboard
+    assert report.count("| hfa |") == 8 and report.count("## Compute per tick") == 1
     # Known outcomes of the reduced runs (modeled timing: the same on any machine).
     by_name = {name: {r["controller"]: r for r in rows} for name, rows in results.items()}
     assert by_name["indoor_srb"]["hfa"]["runs_survived"] == by_name["indoor_srb"]["hfa"]["runs"]

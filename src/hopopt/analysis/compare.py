@@ -81,7 +81,7 @@ from hopopt.fileio import write_bytes_atomically
 from hopopt.sim.log import RunLog
 
 __all__ = [
-    "compare_runs", "ROW_KEYS", "compute_table", "DEADLINE_US", "row_for_runs", "markdown_table", "seed_statistics", "SeedStatistics",
+    "compare_runs", "ROW_KEYS", "compute_table", "COMPUTE_TABLE_INTRO", "DEADLINE_US", "row_for_runs", "markdown_table", "seed_statistics", "SeedStatistics",
     "draw_seed_figure", "FIGURE_PANELS",
 ]  # fmt: skip
 
@@ -329,8 +329,12 @@ COMPUTE_TABLE_INTRO = (
 )
 
 
-def compute_table(rows: list[dict]) -> str:
-    """The compute-per-tick table of compare.md (Python beside onboard, one row per controller), with its explanation."""
+def compute_table(rows: list[dict], intro: bool = True) -> str:
+    """The compute-per-tick table of compare.md (Python beside onboard, one row per controller).
+
+    intro: start with its heading and explanation (`COMPUTE_TABLE_INTRO`);
+    a report of several comparisons gives it once.
+    """
     columns = [
         ("controller", "controller", 0), ("Python", "python_implementation", 0),
         ("Python median (us)", "wall_python_compute_us_median", 1), ("Python p99 (us)", "wall_python_compute_us_p99", 1),
@@ -340,7 +344,8 @@ def compute_table(rows: list[dict]) -> str:
         ("speedup (mean)", "wall_onboard_speedup", 1), ("max dev. torque (N m)", "twin_tau_deviation_max_Nm", -1),
         ("max dev. thrust (N)", "twin_thrust_deviation_max_N", -1),
     ]  # fmt: skip
-    lines = [COMPUTE_TABLE_INTRO, "| " + " | ".join(c[0] for c in columns) + " |", "|" + "---|" * len(columns)]
+    lines = ([COMPUTE_TABLE_INTRO.rstrip("\n") + "\n"] if intro else []) + [
+        "| " + " | ".join(c[0] for c in columns) + " |", "|" + "---|" * len(columns)]  # fmt: skip
     for row in rows:
         cells = [f"{row[key]:.1e}" if digits < 0 and row.get(key) is not None else _fmt(row.get(key), max(digits, 0))
                  for _, key, digits in columns]  # fmt: skip
