@@ -101,7 +101,7 @@ MPC_CONFIG_NAME = "mpc_config.h"
 MPC_MANIFEST_NAME = "mpc_manifest.json"
 MPC_LIBRARY_NAME = "libmpc_onboard.so"
 MPC_REPLAY_NAME = "mpc_replay"
-MPC_RUNTIME_SOURCES: tuple[str, ...] = ("mpc_runtime.hpp", "mpc_runtime.cpp", "hfa_arena.h", "hfa_arena.cpp", "mpc_replay.cpp")
+MPC_RUNTIME_SOURCES: tuple[str, ...] = ("mpc_runtime.hpp", "mpc_runtime.cpp", "hfa_arena.h", "hfa_arena.cpp", "mpc_replay.cpp", "replay_support.hpp")
 MPC_FUNCTION_NAMES: tuple[str, ...] = (
     "hfa_phase_transition",
     "hfa_leg_state",

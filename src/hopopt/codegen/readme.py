@@ -150,7 +150,7 @@ rounding (differences of order 1e-12 N and N m in the tests, on x86-64 and aarch
 | `hfa_runtime.hpp` | the C API (valid C and C++) |
 | `hfa_runtime.cpp` | the runtime: glue, phase machine state, the ProxSuite QPs and their polish |
 | `hfa_arena.h`, `hfa_arena.cpp` | the preallocated arena that keeps `hfa_step` off the heap |
-| `hfa_replay.cpp` | test driver: replays recorded inputs (not needed onboard) |
+| `hfa_replay.cpp`, `replay_support.hpp` | test driver: replays recorded inputs, counts heap allocations (not needed onboard) |
 | `{BUILD_SCRIPT_NAME}`, `{CMAKE_NAME}`, `{TOOLCHAIN_NAME}` | the build (same flags in both) and a cross toolchain example |
 | `third_party/` | ProxSuite {proxsuite_version} and Eigen {eigen_version} headers with their licenses (`third_party/README.md`) |
 | `{MANIFEST_NAME}` | fingerprint, Function names, versions |

@@ -11,13 +11,8 @@
 // of `key=value` pairs: steps, init_allocations, step_allocations, median_us,
 // p99_us, max_us (wall time of hfa_step calls, steady_clock).
 //
-// Allocation counting: link with
-//   -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=aligned_alloc,
-//       --wrap=posix_memalign,--wrap=memalign
-// so every call to those functions from the runtime's object files (including
-// the Eigen and ProxSuite header code inlined into them) lands in the
-// __wrap_* counters below; operator new is replaced for the same purpose.
-// init_allocations > 0 proves the counters see ProxSuite's allocations.
+// Allocation counting: replay_support.hpp (link with the --wrap flags it
+// names). init_allocations > 0 proves the counters see ProxSuite's allocations.
 
 #include <algorithm>
 #include <chrono>
@@ -28,59 +23,7 @@
 #include <vector>
 
 #include "hfa_runtime.hpp"
-
-static long g_allocations = 0;
-
-extern "C" {
-void* __real_malloc(std::size_t size);
-void* __real_calloc(std::size_t n, std::size_t size);
-void* __real_realloc(void* p, std::size_t size);
-void* __real_aligned_alloc(std::size_t alignment, std::size_t size);
-int __real_posix_memalign(void** p, std::size_t alignment, std::size_t size);
-void* __real_memalign(std::size_t alignment, std::size_t size);
-
-void* __wrap_malloc(std::size_t size) {
-  ++g_allocations;
-  return __real_malloc(size);
-}
-void* __wrap_calloc(std::size_t n, std::size_t size) {
-  ++g_allocations;
-  return __real_calloc(n, size);
-}
-void* __wrap_realloc(void* p, std::size_t size) {
-  ++g_allocations;
-  return __real_realloc(p, size);
-}
-void* __wrap_aligned_alloc(std::size_t alignment, std::size_t size) {
-  ++g_allocations;
-  return __real_aligned_alloc(alignment, size);
-}
-int __wrap_posix_memalign(void** p, std::size_t alignment, std::size_t size) {
-  ++g_allocations;
-  return __real_posix_memalign(p, alignment, size);
-}
-void* __wrap_memalign(std::size_t alignment, std::size_t size) {
-  ++g_allocations;
-  return __real_memalign(alignment, size);
-}
-}
-
-void* operator new(std::size_t size) {
-  ++g_allocations;
-  void* p = __real_malloc(size == 0 ? 1 : size);
-  if (p == nullptr) throw std::bad_alloc();
-  return p;
-}
-void* operator new[](std::size_t size) { return operator new(size); }
-void* operator new(std::size_t size, const std::nothrow_t&) noexcept {
-  ++g_allocations;
-  return __real_malloc(size == 0 ? 1 : size);
-}
-void* operator new[](std::size_t size, const std::nothrow_t& tag) noexcept { return operator new(size, tag); }
-void operator delete(void* p) noexcept { std::free(p); }
-void operator delete[](void* p) noexcept { std::free(p); }
-void operator delete(void* p, std::size_t) noexcept { std::free(p); }
-void operator delete[](void* p, std::size_t) noexcept { std::free(p); }
+#include "replay_support.hpp"
 
 static int usage() {
   std::fprintf(stderr,
@@ -111,19 +54,8 @@ int main(int argc, char** argv) {
   }
   if (repeat < 1 || reset_every < 0) return usage();
 
-  std::FILE* f = std::fopen(argv[1], "rb");
-  if (f == nullptr) {
-    std::fprintf(stderr, "hfa_replay: cannot open %s\n", argv[1]);
-    return 1;
-  }
   std::vector<hfa_inputs_t> inputs;
-  hfa_inputs_t record;
-  while (std::fread(&record, sizeof record, 1, f) == 1) inputs.push_back(record);
-  std::fclose(f);
-  if (inputs.empty()) {
-    std::fprintf(stderr, "hfa_replay: no inputs in %s\n", argv[1]);
-    return 1;
-  }
+  if (!read_records("hfa_replay", argv[1], inputs)) return 1;
   std::vector<hfa_outputs_t> outputs(inputs.size());
   std::vector<double> times_us;
   times_us.reserve(inputs.size() * static_cast<std::size_t>(repeat));
@@ -160,19 +92,10 @@ int main(int argc, char** argv) {
   }
   hfa_free(ws);
 
-  if (std::strcmp(argv[2], "-") != 0) {
-    std::FILE* g = std::fopen(argv[2], "wb");
-    if (g == nullptr || std::fwrite(outputs.data(), sizeof(hfa_outputs_t), outputs.size(), g) != outputs.size()) {
-      std::fprintf(stderr, "hfa_replay: cannot write %s\n", argv[2]);
-      return 1;
-    }
-    std::fclose(g);
-  }
-  std::sort(times_us.begin(), times_us.end());
+  if (!write_records("hfa_replay", argv[2], outputs)) return 1;
   const std::size_t n = times_us.size();
-  const double median = n % 2 ? times_us[n / 2] : 0.5 * (times_us[n / 2 - 1] + times_us[n / 2]);
-  const double p99 = times_us[std::min(n - 1, static_cast<std::size_t>(0.99 * static_cast<double>(n - 1) + 0.5))];
   std::printf("steps=%zu init_allocations=%ld step_allocations=%ld errors=%ld median_us=%.3f p99_us=%.3f max_us=%.3f\n",
-              n, init_allocations, step_allocations, errors, median, p99, times_us[n - 1]);
+              n, init_allocations, step_allocations, errors, median(times_us), percentile(times_us, 0.99),
+              *std::max_element(times_us.begin(), times_us.end()));
   return 0;
 }

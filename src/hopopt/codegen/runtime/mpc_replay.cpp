@@ -14,13 +14,8 @@
 // steady_clock), solve_median_us, solve_p99_us (the ticks that solved), and
 // the arena's high-water mark.
 //
-// Allocation counting: link with
-//   -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=aligned_alloc,
-//       --wrap=posix_memalign,--wrap=memalign
-// so every call to those functions from the runtime's object files (including
-// the Eigen and ProxSuite header code inlined into them) lands in the
-// __wrap_* counters below; operator new is replaced for the same purpose.
-// init_allocations > 0 proves the counters see ProxSuite's allocations.
+// Allocation counting: replay_support.hpp (link with the --wrap flags it
+// names). init_allocations > 0 proves the counters see ProxSuite's allocations.
 
 #include <algorithm>
 #include <chrono>
@@ -31,76 +26,11 @@
 #include <vector>
 
 #include "mpc_runtime.hpp"
-
-static long g_allocations = 0;
-
-extern "C" {
-void* __real_malloc(std::size_t size);
-void* __real_calloc(std::size_t n, std::size_t size);
-void* __real_realloc(void* p, std::size_t size);
-void* __real_aligned_alloc(std::size_t alignment, std::size_t size);
-int __real_posix_memalign(void** p, std::size_t alignment, std::size_t size);
-void* __real_memalign(std::size_t alignment, std::size_t size);
-
-void* __wrap_malloc(std::size_t size) {
-  ++g_allocations;
-  return __real_malloc(size);
-}
-void* __wrap_calloc(std::size_t n, std::size_t size) {
-  ++g_allocations;
-  return __real_calloc(n, size);
-}
-void* __wrap_realloc(void* p, std::size_t size) {
-  ++g_allocations;
-  return __real_realloc(p, size);
-}
-void* __wrap_aligned_alloc(std::size_t alignment, std::size_t size) {
-  ++g_allocations;
-  return __real_aligned_alloc(alignment, size);
-}
-int __wrap_posix_memalign(void** p, std::size_t alignment, std::size_t size) {
-  ++g_allocations;
-  return __real_posix_memalign(p, alignment, size);
-}
-void* __wrap_memalign(std::size_t alignment, std::size_t size) {
-  ++g_allocations;
-  return __real_memalign(alignment, size);
-}
-}
-
-void* operator new(std::size_t size) {
-  ++g_allocations;
-  void* p = __real_malloc(size == 0 ? 1 : size);
-  if (p == nullptr) throw std::bad_alloc();
-  return p;
-}
-void* operator new[](std::size_t size) { return operator new(size); }
-void* operator new(std::size_t size, const std::nothrow_t&) noexcept {
-  ++g_allocations;
-  return __real_malloc(size == 0 ? 1 : size);
-}
-void* operator new[](std::size_t size, const std::nothrow_t& tag) noexcept { return operator new(size, tag); }
-void operator delete(void* p) noexcept { std::free(p); }
-void operator delete[](void* p) noexcept { std::free(p); }
-void operator delete(void* p, std::size_t) noexcept { std::free(p); }
-void operator delete[](void* p, std::size_t) noexcept { std::free(p); }
+#include "replay_support.hpp"
 
 static int usage() {
   std::fprintf(stderr, "usage: mpc_replay INPUTS OUTPUTS [--repeat R]\n");
   return 2;
-}
-
-static double percentile(std::vector<double> v, double q) {
-  if (v.empty()) return 0.0;
-  std::sort(v.begin(), v.end());
-  return v[std::min(v.size() - 1, static_cast<std::size_t>(q * static_cast<double>(v.size() - 1) + 0.5))];
-}
-
-static double median(std::vector<double> v) {
-  if (v.empty()) return 0.0;
-  std::sort(v.begin(), v.end());
-  const std::size_t n = v.size();
-  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
 }
 
 int main(int argc, char** argv) {
@@ -114,19 +44,8 @@ int main(int argc, char** argv) {
     }
   }
   if (repeat < 1) return usage();
-  std::FILE* f = std::fopen(argv[1], "rb");
-  if (f == nullptr) {
-    std::fprintf(stderr, "mpc_replay: cannot open %s\n", argv[1]);
-    return 1;
-  }
   std::vector<mpc_inputs_t> inputs;
-  mpc_inputs_t record;
-  while (std::fread(&record, sizeof record, 1, f) == 1) inputs.push_back(record);
-  std::fclose(f);
-  if (inputs.empty()) {
-    std::fprintf(stderr, "mpc_replay: no inputs in %s\n", argv[1]);
-    return 1;
-  }
+  if (!read_records("mpc_replay", argv[1], inputs)) return 1;
   std::vector<mpc_outputs_t> outputs(inputs.size());
   std::vector<double> times_us, solve_us;
   times_us.reserve(inputs.size() * static_cast<std::size_t>(repeat));
@@ -167,14 +86,7 @@ int main(int argc, char** argv) {
   mpc_memory_stats_t stats;
   mpc_memory_stats(ws, &stats);
   mpc_free(ws);
-  if (std::strcmp(argv[2], "-") != 0) {
-    std::FILE* g = std::fopen(argv[2], "wb");
-    if (g == nullptr || std::fwrite(outputs.data(), sizeof(mpc_outputs_t), outputs.size(), g) != outputs.size()) {
-      std::fprintf(stderr, "mpc_replay: cannot write %s\n", argv[2]);
-      return 1;
-    }
-    std::fclose(g);
-  }
+  if (!write_records("mpc_replay", argv[2], outputs)) return 1;
   std::printf(
       "steps=%zu solves=%ld init_allocations=%ld step_allocations=%ld errors=%ld median_us=%.3f p99_us=%.3f max_us=%.3f "
       "solve_median_us=%.3f solve_p99_us=%.3f arena_high_water_bytes=%lld heap_fallbacks=%lld\n",
