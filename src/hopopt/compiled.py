@@ -67,6 +67,7 @@ import numpy as np
 __all__ = [
     "FLAGS",
     "compiled",
+    "compiled_library",
     "jit_disabled",
     "compiler",
     "cache_root",
@@ -141,10 +142,32 @@ def compiled(function: ca.Function, enabled: bool = True) -> ca.Function:
         if hit is not None and hit[0] is function:
             _LOADED.move_to_end(id(function))
             return hit[1]
+    library = compiled_library(function)
+    if library is None:
+        return function
+    fast = ca.external(function.name(), str(library))
+    with _lock:
+        _LOADED[id(function)] = (function, fast)
+        while len(_LOADED) > _LOADED_MAX:
+            _LOADED.popitem(last=False)
+    return fast
+
+
+def compiled_library(function: ca.Function) -> Path | None:
+    """Path of the shared library `compiled(function)` loads (built on first use), or None where it cannot be built.
+
+    The library exports CasADi's C API for the function's name (`name`,
+    `name_work`, ...), so other compiled code (`hopopt.sim.compiled_loop`) can
+    call the very machine code the Python side evaluates. None when no C
+    compiler is found or compilation fails (said once, as in `compiled`);
+    `HOPOPT_NO_JIT` is the caller's to check.
+    """
+    if not isinstance(function, ca.Function):
+        raise TypeError(f"function must be a casadi.Function (got {type(function).__name__})")
     cc = compiler()
     if cc is None:
         _warn_once("hopopt: no C compiler found; CasADi Functions run in CasADi's virtual machine (slower, same results)")
-        return function
+        return None
     name = function.name()
     code = _source(function)
     key = hashlib.sha256("\n".join([code, " ".join(FLAGS), ca.__version__]).encode()).hexdigest()[:20]
@@ -163,13 +186,8 @@ def compiled(function: ca.Function, enabled: bool = True) -> ca.Function:
                 os.replace(partial, library)  # atomic: concurrent runs never load a half-written file
         except (OSError, subprocess.SubprocessError) as err:
             _warn_once(f"hopopt: compiling {name} failed ({err}); CasADi Functions run in CasADi's virtual machine")
-            return function
-    fast = ca.external(name, str(library))
-    with _lock:
-        _LOADED[id(function)] = (function, fast)
-        while len(_LOADED) > _LOADED_MAX:
-            _LOADED.popitem(last=False)
-    return fast
+            return None
+    return library
 
 
 class BufferedCall:

@@ -258,6 +258,17 @@ class ComputeClock:
             return float(measured_s)
         return self.timing.tick.sample(self._tick_rng)
 
+    def tick_normals(self, n: int) -> np.ndarray:
+        """The standard normal draws of the next n modeled tick latencies, (n,) (empty for a fixed latency).
+
+        Latency k is `timing.tick.median_ms * 1e-3 * exp(timing.tick.sigma * z[k])`,
+        the same values n calls of `tick_latency` would give (one stream,
+        drawn in the same order); for an engine that computes them elsewhere.
+        """
+        if self.timing.tick.model == "fixed":
+            return np.zeros(0)
+        return self._tick_rng.standard_normal(int(n))
+
     def solve_latency(self, measured_s: float) -> float:
         """Latency (s) of this solve's plan: a draw of `timing.solve`, or measured_s in wallclock mode."""
         if self.timing.mode == "wallclock":

@@ -340,6 +340,16 @@ class OnboardHFA:
         rc = self._lib.hfa_step(ctypes.byref(inputs), self._outputs_ref, self._require_handle())
         return rc, self.outputs
 
+    @property
+    def c_step_address(self) -> int:
+        """Address of the library's `hfa_step` (for compiled code that steps this workspace itself)."""
+        return ctypes.cast(self._lib.hfa_step, ctypes.c_void_p).value
+
+    @property
+    def c_workspace_address(self) -> int:
+        """Address of this workspace (`hfa_workspace_t*`); valid until `close`."""
+        return int(self._require_handle().value)
+
     def memory_stats(self) -> HFAMemoryStats:
         """`hfa_memory_stats`: arena capacity, high-water mark, bytes in use, heap fallbacks since init."""
         stats = HFAMemoryStats()
@@ -482,6 +492,24 @@ class OnboardHFAController:
         _fill_inputs(self._buffer, 0.0, estimate, Command())
         self.onboard.reset(self._inputs)
         self._t_last = None
+
+    def note_external_ticks(self, t_last: float | None, fault_t: float | None, fault_reason: str) -> None:
+        """Bookkeeping after compiled code stepped this workspace's `hfa_step` itself (`hopopt.sim.compiled_loop`).
+
+        t_last (s): the last tick time the phase machine accepted (None: none);
+        fault_t (s): the first tick that sent the safe actuation (None: none),
+        warned about once like `step` does, with its fault_reason.
+        """
+        if t_last is not None:
+            self._t_last = float(t_last)
+        if fault_t is not None and not self._warned:
+            warnings.warn(
+                f"OnboardHFAController: {fault_reason} at t={fault_t!r}; sending the safe actuation "
+                "(zero hip torques, baseline thrust). Further faults are reported in the diagnostics only.",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            self._warned = True
 
     def step(self, t: float, estimate: StateEstimate, command: Command) -> Actuation:
         """One control tick at time t (s): hip torques (3,) N m, thrusts (3,) N and diagnostics."""

@@ -145,6 +145,11 @@ class DisturbanceModel:
         self._wind_velocity = wind.mean + self._gust
 
     @property
+    def gust(self) -> np.ndarray:
+        """Current gust (3,) m/s in W (the Ornstein-Uhlenbeck state; wind_velocity = mean + gust)."""
+        return self._gust
+
+    @property
     def wind_velocity(self) -> np.ndarray:
         """Current air velocity (3,) m/s in W."""
         return self._wind_velocity

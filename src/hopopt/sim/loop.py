@@ -216,6 +216,7 @@ def simulate(
     stop_on_fall: bool = True,
     timing: str | None = None,
     log_every: int = 1,
+    engine: str = "python",
 ) -> SimResult:
     """Run `scenario` with `controller` in the loop on the chosen plant.
 
@@ -248,6 +249,12 @@ def simulate(
     KeyboardInterrupt), it raises `RunInterrupted` holding the run up to
     the last whole tick. The units of the signals are in `meta["units"]`
     (`RunLog.unit`).
+    engine: "python" (default) runs the ticks in this loop; "compiled" runs
+    whole ticks in C++ (`hopopt.sim.compiled_loop`: the SRB plant with the
+    onboard HFA twin, `OnboardHFAController`) and returns the same
+    `SimResult`; what it does not support (the multibody plant, another
+    controller, pushes, faults, plant options, wallclock timing) is refused
+    with ValueError before the run starts. `meta["engine"]` says which ran.
     """
     if not isinstance(params, Params):
         raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
@@ -274,9 +281,15 @@ def simulate(
     if isinstance(log_every, bool) or not isinstance(log_every, (int, np.integer)) or log_every < 1:
         raise ValueError(f"log_every must be a positive integer number of ticks (got {log_every!r})")
     log_every = int(log_every)
+    if engine not in ("python", "compiled"):
+        raise ValueError(f"engine must be 'python' or 'compiled' (got {engine!r})")
 
     wall_start = time.perf_counter()
     timing_model = run_timing(controller, timing)
+    if engine == "compiled":
+        from hopopt.sim.compiled_loop import check_supported
+
+        check_supported(params, scenario, controller, plant, plant_options, timing_model, len(scenario.terrain.patches))
     # Spawned children are independent of how many are spawned: the first four
     # streams are the same as before the compute stream was added.
     rng_terrain, rng_sensors, rng_latency, rng_wind, rng_compute = (
@@ -298,8 +311,12 @@ def simulate(
     state = the_plant.reset(_initial_condition(params, scenario, terrain, the_plant.leg))
     records: list[EventRecord] = []
     u_prev = the_plant.pack_input(np.zeros(3), np.zeros(3))
-    integrator.start(state, u_prev, 0.0, records)
-    recorder = _Recorder(the_plant, params, len(integrator.last_aux), n_ticks, log_every)
+    if engine == "python":
+        integrator.start(state, u_prev, 0.0, records)
+        aux_size = len(integrator.last_aux)
+    else:  # the compiled loop settles the initial state itself (below)
+        from hopopt.sim.plant import NAUX as aux_size
+    recorder = _Recorder(the_plant, params, aux_size, n_ticks, log_every)
     check_log_memory(n_ticks, log_every, recorder.log.row_bytes, duration, rate)
 
     first = the_plant.state_vector(state)
@@ -326,113 +343,136 @@ def simulate(
     n_late_ticks = 0
     ticks_done = 0  # whole ticks: logged, integrated, checked
     interrupt_signal = None
-    i = 0  # the tick's row in the recorder's block
-    try:
-        for k in range(n_ticks):
-            t = k * period
-            if i == 0:  # a new block: its commanded velocities
-                block_times = (recorder.first_tick + np.arange(recorder.capacity)) * period
-                v_des_table = np.column_stack([np.interp(block_times, schedule.t, schedule.v_x),
-                                               np.interp(block_times, schedule.t, schedule.v_y)])
-                v_des_rows = v_des_table.tolist()  # floats: cheap to compare
-            estimate = estimator.measure(t, sv.p, sv.v, sv.R, sv.omega, sv.q, sv.qd)
-            if command is None or v_des_rows[i] != command_row:
-                command = Command(v_xy_des=v_des_table[i], h_des=schedule.h_des)
-                command_row = v_des_rows[i]
-            tic = time.perf_counter()
-            actuation = controller.step(t, estimate, command)
-            wall_step_s = time.perf_counter() - tic  # a diagnostic; the loop uses the clock's latency
-            compute_latency = clock.tick_latency(wall_step_s)
-            delay = faults.link_delay(t, latency.sample()) + compute_latency  # fault injection: a latency spike replaces the link delay
-            late_tick = delay >= period
-            if late_tick:
-                # Arrives at or after the next tick: dropped, the previous actuation holds (hopopt.timing).
-                n_late_ticks += 1
-                u_new = u_prev
-            else:
-                applied = actuators.apply(actuation.tau_m, actuation.thrusts)
-            if has_wind:
-                F_wind = disturbances.wind_force(sv.v)
-                disturbances.advance_wind(period)
+    compiled_run = None
+    if engine == "compiled":
+        from hopopt.sim.compiled_loop import CompiledLoop
 
-            # Record the tick (the state sampled at t, before the new actuation acts).
-            ch_t[i] = t
-            ch_x[i] = the_plant.log_vector(state)
-            np.concatenate((estimate.p, estimate.v, estimate.R.ravel(), estimate.omega, estimate.q, estimate.qd), out=ch_est[i])
-            ch_cmd[i, 0:2] = v_des_table[i]
-            ch_cmd[i, 2] = h_des
-            np.concatenate((actuation.tau_m, actuation.thrusts, applied.tau_m, applied.thrust_cmd), out=ch_act[i])  # applied: held if late
-            ch_mode[i] = int(state.mode)
-            ch_est_contact[i] = estimator.stance
-            ch_patch[i] = state.patch
-            recorder.diagnostics.append(actuation.diagnostics)
+        compiled_run = CompiledLoop(
+            plant=the_plant, state=state, controller=controller, estimator=estimator, latency=latency, clock=clock,
+            disturbances=disturbances, actuators=actuators, schedule=schedule,
+            settings=integrator.settings, body_points=fall_detector.body_points, fall_angle=FALL_ANGLE, n_ticks=n_ticks,
+            period=period, stop_on_fall=stop_on_fall, profile=bool(os.environ.get("HOPOPT_PROFILE_LOOP")),
+        )  # fmt: skip
+        compiled_run.start(records)
+        loop_start = time.perf_counter()
+        try:
+            compiled_run.run(recorder, records, bar, not has_wind)
+        except KeyboardInterrupt as interrupt:  # the whole ticks handed over so far; RunInterrupted below
+            interrupt_signal = getattr(interrupt, "signal_name", "SIGINT")
+            compiled_run.collect(recorder, records)
+        finally:
+            bar.close()
+        outcome = compiled_run.finish()
+        ticks_done, n_late_ticks = outcome["ticks_done"], outcome["late_ticks"]
+        fell, fall_time, fall_reason = outcome["fell"], outcome["fall_time"], outcome["fall_reason"]
+    else:
+        i = 0  # the tick's row in the recorder's block
+        try:
+            for k in range(n_ticks):
+                t = k * period
+                if i == 0:  # a new block: its commanded velocities
+                    block_times = (recorder.first_tick + np.arange(recorder.capacity)) * period
+                    v_des_table = np.column_stack([np.interp(block_times, schedule.t, schedule.v_x),
+                                                   np.interp(block_times, schedule.t, schedule.v_y)])
+                    v_des_rows = v_des_table.tolist()  # floats: cheap to compare
+                estimate = estimator.measure(t, sv.p, sv.v, sv.R, sv.omega, sv.q, sv.qd)
+                if command is None or v_des_rows[i] != command_row:
+                    command = Command(v_xy_des=v_des_table[i], h_des=schedule.h_des)
+                    command_row = v_des_rows[i]
+                tic = time.perf_counter()
+                actuation = controller.step(t, estimate, command)
+                wall_step_s = time.perf_counter() - tic  # a diagnostic; the loop uses the clock's latency
+                compute_latency = clock.tick_latency(wall_step_s)
+                delay = faults.link_delay(t, latency.sample()) + compute_latency  # fault injection: a latency spike replaces the link delay
+                late_tick = delay >= period
+                if late_tick:
+                    # Arrives at or after the next tick: dropped, the previous actuation holds (hopopt.timing).
+                    n_late_ticks += 1
+                    u_new = u_prev
+                else:
+                    applied = actuators.apply(actuation.tau_m, actuation.thrusts)
+                if has_wind:
+                    F_wind = disturbances.wind_force(sv.v)
+                    disturbances.advance_wind(period)
 
-            # Integrate to the next tick under the zero-order hold.
-            t_next = (k + 1) * period
-            t_apply = t + delay
-            breaks = disturbances.breakpoints(t, t_next) if disturbances.pushes else ()
-            if faults.rotors:  # fault injection: a stuck rotor's start and end split the interval too
-                breaks = sorted({*breaks, *faults.breakpoints(t, t_next)})
-            if breaks:
-                cuts = sorted({t, t_next, *([t_apply] if delay > 0 and not late_tick else []), *breaks})
-            elif delay > 0 and not late_tick:
-                cuts = (t, t_apply, t_next)
-            else:
-                cuts = (t, t_next)
-            if not late_tick:
-                u_new = the_plant.pack_input(applied.tau_m, applied.thrust_cmd, F_wind)
-            elif has_wind:
-                u_new = u_new.copy()
-                u_new[6:9] = F_wind
-            if has_wind:
-                u_prev = u_prev.copy()
-                u_prev[6:9] = F_wind  # the wind of this tick acts under the previous actuation too
-            n_events_before = len(records)
-            try:
-                for j in range(len(cuts) - 1):
-                    a, b = cuts[j], cuts[j + 1]
-                    u = u_prev if a < t_apply else u_new
-                    if disturbances.pushes:
-                        push = disturbances.push_inputs(0.5 * (a + b), sv.R)
-                        if push.active:
-                            u = u.copy()
-                            u[6:9] += push.F_extra
-                            u[9:12] += push.tau_extra
-                            u[12:15] = push.F_point
-                            u[15:18] = push.r_point
-                    if faults.rotors:  # fault injection: a stuck rotor's thrust command is 0 at the plant input
-                        u = faults.plant_input(0.5 * (a + b), u)
-                    integrator.advance(state, u, a, b, records)
-                    if j == 0:
-                        ch_aux[i] = integrator.start_aux
-                reason = the_plant.check(state)
-            except PlantError as err:  # raised by a plant whose state left its domain mid-step
-                reason = f"plant: {err}"
-            u_prev = u_new
-            misc = ch_misc[i]
-            misc[0], misc[1], misc[2] = wall_step_s * 1e6, delay, len(records) - n_events_before
-            misc[8], misc[9] = compute_latency, late_tick
-            if has_wind:
-                misc[3:6] = F_wind
-                misc[6:8] = disturbances.wind_velocity[:2]
-            ticks_done = k + 1
-            i += 1
-            sv = the_plant.state_vector(state)  # the next tick's sample
-            if reason is None:
-                reason = fall_detector(sv)
-            if i == recorder.capacity:
-                recorder.flush(i, records, not has_wind)
-                i = 0
-            if reason is not None:
-                fell, fall_time, fall_reason = True, t_next, reason
-                if stop_on_fall:
-                    break
-            if k % 50 == 49:
-                bar.update(ticks_done)
-    except KeyboardInterrupt as interrupt:  # keep the whole ticks so far; RunInterrupted below
-        interrupt_signal = getattr(interrupt, "signal_name", "SIGINT")
-    finally:
-        bar.close()
+                # Record the tick (the state sampled at t, before the new actuation acts).
+                ch_t[i] = t
+                ch_x[i] = the_plant.log_vector(state)
+                np.concatenate((estimate.p, estimate.v, estimate.R.ravel(), estimate.omega, estimate.q, estimate.qd), out=ch_est[i])
+                ch_cmd[i, 0:2] = v_des_table[i]
+                ch_cmd[i, 2] = h_des
+                np.concatenate((actuation.tau_m, actuation.thrusts, applied.tau_m, applied.thrust_cmd), out=ch_act[i])  # applied: held if late
+                ch_mode[i] = int(state.mode)
+                ch_est_contact[i] = estimator.stance
+                ch_patch[i] = state.patch
+                recorder.diagnostics.append(actuation.diagnostics)
+
+                # Integrate to the next tick under the zero-order hold.
+                t_next = (k + 1) * period
+                t_apply = t + delay
+                breaks = disturbances.breakpoints(t, t_next) if disturbances.pushes else ()
+                if faults.rotors:  # fault injection: a stuck rotor's start and end split the interval too
+                    breaks = sorted({*breaks, *faults.breakpoints(t, t_next)})
+                if breaks:
+                    cuts = sorted({t, t_next, *([t_apply] if delay > 0 and not late_tick else []), *breaks})
+                elif delay > 0 and not late_tick:
+                    cuts = (t, t_apply, t_next)
+                else:
+                    cuts = (t, t_next)
+                if not late_tick:
+                    u_new = the_plant.pack_input(applied.tau_m, applied.thrust_cmd, F_wind)
+                elif has_wind:
+                    u_new = u_new.copy()
+                    u_new[6:9] = F_wind
+                if has_wind:
+                    u_prev = u_prev.copy()
+                    u_prev[6:9] = F_wind  # the wind of this tick acts under the previous actuation too
+                n_events_before = len(records)
+                try:
+                    for j in range(len(cuts) - 1):
+                        a, b = cuts[j], cuts[j + 1]
+                        u = u_prev if a < t_apply else u_new
+                        if disturbances.pushes:
+                            push = disturbances.push_inputs(0.5 * (a + b), sv.R)
+                            if push.active:
+                                u = u.copy()
+                                u[6:9] += push.F_extra
+                                u[9:12] += push.tau_extra
+                                u[12:15] = push.F_point
+                                u[15:18] = push.r_point
+                        if faults.rotors:  # fault injection: a stuck rotor's thrust command is 0 at the plant input
+                            u = faults.plant_input(0.5 * (a + b), u)
+                        integrator.advance(state, u, a, b, records)
+                        if j == 0:
+                            ch_aux[i] = integrator.start_aux
+                    reason = the_plant.check(state)
+                except PlantError as err:  # raised by a plant whose state left its domain mid-step
+                    reason = f"plant: {err}"
+                u_prev = u_new
+                misc = ch_misc[i]
+                misc[0], misc[1], misc[2] = wall_step_s * 1e6, delay, len(records) - n_events_before
+                misc[8], misc[9] = compute_latency, late_tick
+                if has_wind:
+                    misc[3:6] = F_wind
+                    misc[6:8] = disturbances.wind_velocity[:2]
+                ticks_done = k + 1
+                i += 1
+                sv = the_plant.state_vector(state)  # the next tick's sample
+                if reason is None:
+                    reason = fall_detector(sv)
+                if i == recorder.capacity:
+                    recorder.flush(i, records, not has_wind)
+                    i = 0
+                if reason is not None:
+                    fell, fall_time, fall_reason = True, t_next, reason
+                    if stop_on_fall:
+                        break
+                if k % 50 == 49:
+                    bar.update(ticks_done)
+        except KeyboardInterrupt as interrupt:  # keep the whole ticks so far; RunInterrupted below
+            interrupt_signal = getattr(interrupt, "signal_name", "SIGINT")
+        finally:
+            bar.close()
 
     # Whole ticks only: an interrupted tick's partial row is dropped.
     recorder.flush(ticks_done - recorder.first_tick, records, not has_wind)
@@ -471,13 +511,16 @@ def simulate(
         "patches": [p.name for p in terrain.patches],
         "diagnostic_codes": recorder.codes.codes,
         "diagnostics_not_logged": sorted(recorder.skipped),
-        "integrator": {"steps": integrator.n_steps, "root_evaluations": integrator.n_root_evaluations,
-                       "zeno": integrator.n_zeno},
+        "integrator": outcome["integrator"] if compiled_run is not None else {
+            "steps": integrator.n_steps, "root_evaluations": integrator.n_root_evaluations, "zeno": integrator.n_zeno},
+        "engine": engine,
         "l0": params.robot.l0,
         "units": signal_units(signals, getattr(controller, "diagnostic_units", None)),
     }  # fmt: skip
     if recorder.statistics is not None:
         meta["tick_statistics"] = recorder.statistics.to_dict()
+    if compiled_run is not None and compiled_run.config.profile:
+        meta["compiled_profile"] = compiled_run.profile()  # HOPOPT_PROFILE_LOOP=1: wall time by part (benchmarks)
     # Fault injection and pushes as they acted (hopopt.sim.faults, DisturbanceModel.acted_pushes): the figures mark both.
     meta.update(faults=faults.records(sim_time), fault_bits=dict(FAULT_BITS), pushes=disturbances.acted_pushes(sim_time))
     log = RunLog(signals, records, meta)

@@ -214,6 +214,20 @@ class Estimator:
         self._anchor_v = np.array(v, dtype=float).tolist()
         self._p = np.array(p, dtype=float)
 
+    def bookkeeping(self) -> dict:
+        """The estimator's memory between ticks, for an engine that continues it elsewhere (`hopopt.sim.compiled_loop`).
+
+        stance (bool); anchor_t, t_last (s); anchor_p, anchor_v, p (3,) W (m, m/s):
+        the last stance estimate the flight prediction starts from and the
+        last position estimate; attitude_bias (3,) rad and gyro_bias (3,)
+        rad/s, the run's constant sensor biases (B).
+        """
+        return {
+            "stance": bool(self.stance), "anchor_t": float(self._anchor_t), "t_last": float(self._t_last),
+            "anchor_p": list(self._anchor_p), "anchor_v": list(self._anchor_v), "p": np.array(self._p, dtype=float),
+            "attitude_bias": self._attitude_bias.copy(), "gyro_bias": self._gyro_bias.copy(),
+        }  # fmt: skip
+
     def measure(self, t: float, p, v, R, omega, q, qd) -> StateEstimate:
         """Estimate at time t from the true state (the sensors sample it; only they see it)."""
         s = self.sensing
