@@ -1,0 +1,163 @@
+"""engine="compiled" (hopopt.sim.compiled_loop) against the Python engine: same events, states, log and metadata; refusals."""
+
+import math
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import hopopt
+from hopopt.analysis.metrics import hop_touchdowns
+from hopopt.params import load
+from hopopt.sim import simulate
+from hopopt.sim.loop import ControllerOff
+from hopopt.sim.scenario import load_scenario
+
+pytest.importorskip("ctypes")
+
+FAULT_SCENARIO = Path(hopopt.__file__).parent / "configs" / "scenarios" / "fault_rotor_stuck.toml"
+STATE = ("p", "v", "R", "omega", "q", "qd", "thrust", "f_c", "foot")
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load()
+
+
+def _twin(params):
+    from hopopt.codegen.onboard import OnboardHFAController
+
+    return OnboardHFAController(params)
+
+
+def _run(params, scenario, engine, **kwargs):
+    kwargs.setdefault("progress", False)
+    return simulate(params, scenario, _twin(params), engine=engine, **kwargs)
+
+
+def _reproducible(value):
+    """A metadata value without its measured wall-clock entries (nested dicts too)."""
+    if isinstance(value, dict):
+        return {k: _reproducible(v) for k, v in value.items() if "wall" not in k}
+    return value
+
+
+def _assert_same_run(a, b, tol=1e-9):
+    """Same event sequence (names, times within tol s), states within tol, every reproducible signal, the metadata."""
+    assert [e.name for e in a.events] == [e.name for e in b.events]
+    for x, y in zip(a.events, b.events):
+        assert abs(x.t - y.t) <= tol, (x, y)
+        assert (x.mode_from, x.mode_to) == (y.mode_from, y.mode_to)
+        assert x.info.keys() == y.info.keys()
+    assert a.log.names == b.log.names
+    for name in a.log.reproducible_names:
+        x, y = a.log[name], b.log[name]
+        assert x.shape == y.shape and x.dtype == y.dtype, name
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(y, x, rtol=0, atol=tol if name in STATE else max(tol, 1e-6), equal_nan=True, err_msg=name)
+        else:
+            np.testing.assert_array_equal(y, x, err_msg=name)
+    for key, value in a.meta.items():
+        if "wall" in key or key == "engine":
+            continue
+        assert _reproducible(b.meta[key]) == _reproducible(value), key
+    assert (a.meta["engine"], b.meta["engine"]) == ("python", "compiled")
+
+
+def test_indoor_first_second_matches_python(params):
+    a = _run(params, "indoor", "python", duration=1.0)
+    b = _run(params, "indoor", "compiled", duration=1.0)
+    assert len(a.events) >= 4  # two hops: touchdown, plastic impact, liftoff twice
+    _assert_same_run(a, b)
+
+
+def test_outdoor_first_second_matches_python(params):
+    a = _run(params, "outdoor", "python", duration=1.0)
+    b = _run(params, "outdoor", "compiled", duration=1.0)
+    assert {"touchdown", "stick", "liftoff"} <= {e.name for e in a.events}  # compliant grass, wind, height noise
+    _assert_same_run(a, b)
+
+
+def test_ideal_sensing_log_every_and_outdoor_patch_crossing(params):
+    # Start on the grass 1 cm before the board: the first hops cross the patch boundary (patch events, the wood's law).
+    scenario = load_scenario("outdoor")
+    from dataclasses import replace
+
+    scenario = replace(scenario, initial=replace(scenario.initial, position_xy=(0.89, 0.0), velocity=(0.3, 0.0, 0.0)))
+    a = _run(params, scenario, "python", duration=1.0, sensing="ideal", log_every=3)
+    b = _run(params, scenario, "compiled", duration=1.0, sensing="ideal", log_every=3)
+    assert any(e.name.startswith("patch_") for e in a.events)
+    _assert_same_run(a, b)
+    assert "tick_statistics" in b.meta
+
+
+@pytest.mark.parametrize("scenario", ["indoor", "outdoor"])
+def test_seeds_agree_on_hops_and_survival(params, scenario):
+    # Over 3 s the two engines' states part at the level the event location leaves open (brackets of 1e-10 s,
+    # amplified by each impact), so the check is statistical: the same survival and hop counts within one.
+    for seed in range(6):
+        a = _run(params, scenario, "python", duration=3.0, seed=seed)
+        b = _run(params, scenario, "compiled", duration=3.0, seed=seed)
+        assert a.fell == b.fell, seed
+        assert abs(len(hop_touchdowns(a.log)) - len(hop_touchdowns(b.log))) <= 1, seed
+
+
+def test_refusals_name_the_feature(params):
+    twin = _twin(params)
+    with pytest.raises(ValueError, match="SRB plant only"):
+        simulate(params, "indoor", twin, plant="multibody", engine="compiled", progress=False, duration=0.01)
+    with pytest.raises(ValueError, match="onboard HFA twin"):
+        simulate(params, "indoor", ControllerOff(), engine="compiled", progress=False, duration=0.01)
+    with pytest.raises(ValueError, match="pushes"):
+        simulate(params, "push", twin, engine="compiled", progress=False, duration=0.01)
+    with pytest.raises(ValueError, match="fault injection"):
+        simulate(params, FAULT_SCENARIO, twin, engine="compiled", progress=False, duration=0.01)
+    with pytest.raises(ValueError, match="plant options"):
+        simulate(params, "indoor", twin, engine="compiled", plant_options={"step_scale": 0.5}, progress=False, duration=0.01)
+    with pytest.raises(ValueError, match="modeled compute timing"):
+        simulate(params, "indoor", twin, engine="compiled", timing="wallclock", progress=False, duration=0.01)
+    with pytest.raises(ValueError, match="engine must be"):
+        simulate(params, "indoor", twin, engine="fast", progress=False, duration=0.01)
+
+
+def test_no_jit_is_refused(params, monkeypatch):
+    twin = _twin(params)
+    monkeypatch.setenv("HOPOPT_NO_JIT", "1")
+    with pytest.raises(ValueError, match="HOPOPT_NO_JIT"):
+        simulate(params, "indoor", twin, engine="compiled", progress=False, duration=0.01)
+
+
+def test_stop_on_fall_false_and_fall_reason(params):
+    # Leg-only twin with the propellers forced off, tipped 30 deg: it falls; both engines say when and why.
+    from dataclasses import replace
+
+    from hopopt.codegen.onboard import OnboardHFAController
+
+    scenario = load_scenario("indoor")
+    scenario = replace(scenario, initial=replace(scenario.initial, rpy=(math.radians(40.0), 0.0, 0.0)))
+    runs = [
+        simulate(params, scenario, OnboardHFAController(params, propellers_enabled=False), engine=engine, duration=1.5,
+                 progress=False, propellers_enabled=False, sensing="ideal")  # fmt: skip
+        for engine in ("python", "compiled")
+    ]
+    a, b = runs
+    assert a.fell and b.fell
+    assert (a.meta["fall_time_s"], a.meta["fall_reason"]) == (b.meta["fall_time_s"], b.meta["fall_reason"])
+    assert len(a.log) == len(b.log)
+
+
+def test_interrupt_keeps_the_blocks_handed_over(params, monkeypatch):
+    from hopopt.sim.loop import LOG_BLOCK_TICKS, RunInterrupted
+    from hopopt.sim.progress import RunProgress
+
+    def interrupt(self, ticks):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(RunProgress, "update", interrupt)
+    with pytest.raises(RunInterrupted) as caught:
+        _run(params, "indoor", "compiled", duration=5.0)
+    result = caught.value.result
+    assert result.meta["interrupted"] and result.meta["ticks"] == LOG_BLOCK_TICKS == len(result.log)
+    assert all(e.t <= LOG_BLOCK_TICKS * result.meta["duration_s"] / 2500 + 1e-12 for e in result.events)
+    assert np.isfinite(result.log["p"]).all() and np.isfinite(result.log["diag_leg_length"]).all()
