@@ -76,6 +76,7 @@ def _run(args) -> int:
         propellers_enabled=not args.no_propellers,
         timing=args.timing,
         log_every=args.log_every,
+        engine=args.engine,
     )
     out = Path(args.out or f"runs/{Path(args.scenario).stem}_{args.controller}_{args.plant}")
     check_output_dir(out, create_parents=args.out is None)  # before any controller or simulation
@@ -291,6 +292,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "summary's metrics still use every tick. Memory grows with the ticks kept")
     p_run.add_argument("--timing", default=None, choices=TIMING_MODES,
                        help="compute latencies: modeled (seeded, the default) or wallclock (measured on this machine)")
+    p_run.add_argument("--engine", default="python", choices=("python", "compiled"),
+                       help="python (default): ticks in the Python loop; compiled: whole ticks in C++, the SRB plant with "
+                            "--controller hfa-onboard only (pushes, faults, wallclock timing are refused)")
     p_run.add_argument("--config", default=None, metavar="FILE", help="parameter TOML file (default: the packaged pro_omega2.toml)")
     p_run.add_argument("--animate", action="store_true", help="also write OUT/replay.html (see `hopopt animate`)")
     p_run.set_defaults(func=_run)

@@ -260,6 +260,7 @@ class RunRequest:
     propellers_enabled: bool = True
     timing: str | None = None
     log_every: int = 1  # keep every N-th tick in the log (`simulate`)
+    engine: str = "python"  # "compiled": whole ticks in C++ (`hopopt.sim.compiled_loop`; SRB plant, hfa-onboard)
 
     def __post_init__(self):
         ControllerSpec(self.controller, propellers_enabled=self.propellers_enabled)  # raises naming the controller
@@ -269,6 +270,8 @@ class RunRequest:
 
         if self.timing is not None and self.timing not in TIMING_MODES:
             raise ValueError(f"timing must be one of {', '.join(TIMING_MODES)} (got {self.timing!r})")
+        if self.engine not in ("python", "compiled"):
+            raise ValueError(f"engine must be 'python' or 'compiled' (got {self.engine!r})")
         if self.plant not in PLANTS:
             raise ValueError(f"plant must be one of {PLANTS} (got {self.plant!r})")
         if self.sensing is not None and self.sensing not in SENSING:
@@ -298,6 +301,7 @@ def simulate_request(request: RunRequest, params: Params, progress: bool = True)
         propellers_enabled=request.propellers_enabled,
         timing=request.timing,
         log_every=request.log_every,
+        engine=request.engine,
     )
     return _named(result, request)
 
