@@ -17,7 +17,6 @@ from hopopt.sim.scenario import load_scenario
 pytest.importorskip("ctypes")
 
 FAULT_SCENARIO = Path(hopopt.__file__).parent / "configs" / "scenarios" / "fault_rotor_stuck.toml"
-STATE = ("p", "v", "R", "omega", "q", "qd", "thrust", "f_c", "foot")
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +54,7 @@ def _assert_same_run(a, b, tol=1e-9):
         x, y = a.log[name], b.log[name]
         assert x.shape == y.shape and x.dtype == y.dtype, name
         if np.issubdtype(x.dtype, np.floating):
-            np.testing.assert_allclose(y, x, rtol=0, atol=tol if name in STATE else max(tol, 1e-6), equal_nan=True, err_msg=name)
+            np.testing.assert_allclose(y, x, rtol=0, atol=tol, equal_nan=True, err_msg=name)
         else:
             np.testing.assert_array_equal(y, x, err_msg=name)
     for key, value in a.meta.items():
@@ -92,15 +91,69 @@ def test_ideal_sensing_log_every_and_outdoor_patch_crossing(params):
     assert "tick_statistics" in b.meta
 
 
+def _numpy_exact() -> bool:
+    from hopopt.sim.compiled_loop import numpy_blas
+
+    return numpy_blas() is not None
+
+
+@pytest.mark.parametrize("scenario", ["indoor", "outdoor"])
+def test_whole_scenario_is_the_same_run(params, scenario):
+    # With numpy's own BLAS / LAPACK in the ported resets, every operation is the Python engine's: the whole
+    # scenario (9.4 s indoor with its Zeno events, 13 s outdoor across grass and wood) is the same run, bit for bit.
+    if not _numpy_exact():
+        pytest.skip("numpy's BLAS is not one the compiled loop can call: the engines agree to rounding only")
+    a = _run(params, scenario, "python")
+    b = _run(params, scenario, "compiled")
+    _assert_same_run(a, b, tol=0.0)
+
+
 @pytest.mark.parametrize("scenario", ["indoor", "outdoor"])
 def test_seeds_agree_on_hops_and_survival(params, scenario):
-    # Over 3 s the two engines' states part at the level the event location leaves open (brackets of 1e-10 s,
-    # amplified by each impact), so the check is statistical: the same survival and hop counts within one.
-    for seed in range(6):
+    # Bit for bit with numpy's BLAS; otherwise the states part at the level the event location leaves open
+    # (brackets of 1e-10 s, amplified by each impact) and the check is statistical: survival and hops within one.
+    exact = _numpy_exact()
+    for seed in range(1, 7):
         a = _run(params, scenario, "python", duration=3.0, seed=seed)
         b = _run(params, scenario, "compiled", duration=3.0, seed=seed)
         assert a.fell == b.fell, seed
-        assert abs(len(hop_touchdowns(a.log)) - len(hop_touchdowns(b.log))) <= 1, seed
+        if exact:
+            _assert_same_run(a, b, tol=0.0)
+        else:
+            assert abs(len(hop_touchdowns(a.log)) - len(hop_touchdowns(b.log))) <= 1, seed
+
+
+def test_ported_plastic_impact_is_numpy_bit_for_bit():
+    import ctypes
+
+    from hopopt.sim.compiled_loop import load_library, numpy_blas
+    from hopopt.sim.contact import plastic_impact
+
+    blas = numpy_blas()
+    if blas is None:
+        pytest.skip("numpy's BLAS is not one the compiled loop can call")
+    lib = load_library()
+    pointers = (ctypes.c_void_p * 4)(*blas)
+    rng = np.random.default_rng(7)
+    kinds = {"stick": 0, "sliding": 0, "painleve": 0}
+    for k in range(600):
+        M = rng.standard_normal((3, 3))
+        W = M @ M.T + 0.05 * np.eye(3) + (0.3 * rng.standard_normal((3, 3)) if k % 3 == 0 else 0.0)
+        n = rng.standard_normal(3)
+        n[2] = abs(n[2]) + 1.0
+        n /= np.linalg.norm(n)
+        u = rng.standard_normal(3)
+        u -= (2.0 + abs(u @ n)) * rng.uniform(0.1, 1.0) * n
+        mu = rng.uniform(0.05, 1.0)
+        ref = plastic_impact(W, u, n, mu)
+        out = np.zeros(8)
+        lib.cl_test_plastic_impact(pointers, W.ctypes.data, u.ctypes.data, n.ctypes.data, mu, out.ctypes.data)
+        np.testing.assert_array_equal(out[:3], ref.impulse)
+        assert (bool(out[6]), bool(out[7])) == (ref.sliding, ref.painleve)
+        if ref.sliding:
+            np.testing.assert_array_equal(out[3:6], ref.slip_direction)
+        kinds["painleve" if ref.painleve else "sliding" if ref.sliding else "stick"] += 1
+    assert min(kinds.values()) > 20  # every branch exercised
 
 
 def test_refusals_name_the_feature(params):

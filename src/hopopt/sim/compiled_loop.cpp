@@ -60,6 +60,10 @@ typedef struct cl_config {
   void* meas_work;
   void* hfa_step;
   void* hfa_workspace;
+  void* blas_ddot;  // numpy's cblas_ddot, cblas_dgemv, cblas_dgemm, dgesv (64-bit ints), or null
+  void* blas_dgemv;
+  void* blas_dgemm;
+  void* lapack_dgesv;
   int64_t n_patches;
   double terrain_params[MAX_PATCHES * PATCH_PARAMS];
   double patch_law[MAX_PATCHES * 5];   // rigid flag, mu, stiffness, damping, exponent
@@ -191,53 +195,98 @@ struct Casadi {
   }
 };
 
-double dot3(const double* a, const double* b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
-double norm3(const double* a) { return std::sqrt(dot3(a, a)); }
-void cross3(const double* a, const double* b, double* c) {
-  c[0] = a[1] * b[2] - a[2] * b[1];
-  c[1] = a[2] * b[0] - a[0] * b[2];
-  c[2] = a[0] * b[1] - a[1] * b[0];
+// numpy's small linear algebra, operation for operation: when the configuration carries the BLAS / LAPACK
+// functions numpy itself is linked with (cl_config_t.blas_*), these call them with the arguments numpy's
+// matmul / dot / linalg.solve pass (numpy/_core/src/umath/matmul.c.src, umath_linalg.cpp), so the ported
+// resets give numpy's results bit for bit; without them, plain loops (equal to rounding).
+typedef double (*DdotFn)(int64_t n, const double* x, int64_t incx, const double* y, int64_t incy);
+typedef void (*DgemvFn)(int order, int trans, int64_t m, int64_t n, double alpha, const double* a, int64_t lda, const double* x,
+                        int64_t incx, double beta, double* y, int64_t incy);
+typedef void (*DgemmFn)(int order, int ta, int tb, int64_t m, int64_t n, int64_t k, double alpha, const double* a, int64_t lda,
+                        const double* b, int64_t ldb, double beta, double* c, int64_t ldc);
+typedef void (*DgesvFn)(const int64_t* n, const int64_t* nrhs, double* a, const int64_t* lda, int64_t* ipiv, double* b,
+                        const int64_t* ldb, int64_t* info);
+constexpr int kRowMajor = 101, kColMajor = 102, kNoTrans = 111, kTrans = 112;
+DdotFn g_ddot = nullptr;
+DgemvFn g_dgemv = nullptr;
+DgemmFn g_dgemm = nullptr;
+DgesvFn g_dgesv = nullptr;
+
+// a @ b, 1-D (numpy DOUBLE_dot -> cblas_ddot)
+double np_dot(const double* a, const double* b, int n = 3) {
+  if (g_ddot) return g_ddot(n, a, 1, b, 1);
+  double s = 0.0;
+  for (int i = 0; i < n; ++i) s += a[i] * b[i];
+  return s;
 }
-void matvec3(const double* M, const double* x, double* y) {  // M row-major
-  for (int i = 0; i < 3; ++i) y[i] = M[3 * i] * x[0] + M[3 * i + 1] * x[1] + M[3 * i + 2] * x[2];
+double dot3(const double* a, const double* b) { return np_dot(a, b, 3); }
+// np.linalg.norm of a 1-D array: sqrt(x.dot(x))
+double norm3(const double* a) { return std::sqrt(np_dot(a, a, 3)); }
+// A @ x, A (m, n) C-contiguous: matmul's matrix_vector, gemv(ColMajor, Trans, n, m, A, lda n)
+void np_matvec(const double* A, int m, int n, const double* x, double* y) {
+  if (g_dgemv) return g_dgemv(kColMajor, kTrans, n, m, 1.0, A, n, x, 1, 0.0, y, 1);
+  for (int i = 0; i < m; ++i) y[i] = np_dot(A + n * i, x, n);
 }
-// Solve A x = b (3 x 3, row-major) by Gaussian elimination with partial pivoting (np.linalg.solve: LU, partial pivoting).
-void solve3(const double* A_in, const double* b_in, double* x) {
+void matvec3(const double* M, const double* x, double* y) { np_matvec(M, 3, 3, x, y); }
+// x @ A, A (m, n) C-contiguous, n > 1: matmul's vector_matrix, gemv(RowMajor, Trans, m, n, A, lda n)
+void np_vecmat(const double* x, const double* A, int m, int n, double* y) {
+  if (g_dgemv) return g_dgemv(kRowMajor, kTrans, m, n, 1.0, A, n, x, 1, 0.0, y, 1);
+  for (int j = 0; j < n; ++j) {
+    double s = 0.0;
+    for (int i = 0; i < m; ++i) s += x[i] * A[n * i + j];
+    y[j] = s;
+  }
+}
+// A^T y for A (m, n) C-contiguous, given as the F-contiguous view A.T (m > 1): gemv(RowMajor, Trans, m, n, A, lda n)
+void np_transposed_matvec(const double* A, int m, int n, const double* x, double* y) { np_vecmat(x, A, m, n, y); }
+// C = A @ B (RowMajor, A (m, k) C-contiguous, B (k, n) C-contiguous or, trans_b, B given as (n, k) C-contiguous)
+void np_gemm(const double* A, const double* B, bool trans_b, int m, int n, int k, double* C) {
+  if (g_dgemm) return g_dgemm(kRowMajor, kNoTrans, trans_b ? kTrans : kNoTrans, m, n, k, 1.0, A, k, B, trans_b ? k : n, 0.0, C, n);
+  for (int i = 0; i < m; ++i)
+    for (int j = 0; j < n; ++j) {
+      double s = 0.0;
+      for (int l = 0; l < k; ++l) s += A[k * i + l] * (trans_b ? B[k * j + l] : B[n * l + j]);
+      C[n * i + j] = s;
+    }
+}
+// np.linalg.solve(A, b), A (n, n) C-contiguous, n <= 3: dgesv on the Fortran-ordered copy (umath_linalg's linearize)
+void np_solve(const double* A_in, const double* b_in, double* x, int n) {
   double A[9], b[3];
-  std::memcpy(A, A_in, sizeof A);
-  std::memcpy(b, b_in, sizeof b);
-  for (int k = 0; k < 3; ++k) {
+  for (int i = 0; i < n; ++i) {
+    b[i] = b_in[i];
+    for (int j = 0; j < n; ++j) A[i + n * j] = A_in[n * i + j];  // column-major
+  }
+  if (g_dgesv) {
+    int64_t N = n, nrhs = 1, ipiv[3], info = 0;
+    g_dgesv(&N, &nrhs, A, &N, ipiv, b, &N, &info);
+    for (int i = 0; i < n; ++i) x[i] = b[i];
+    return;
+  }
+  // Gaussian elimination with partial pivoting on the column-major copy.
+  for (int k = 0; k < n; ++k) {
     int p = k;
-    for (int i = k + 1; i < 3; ++i)
-      if (std::fabs(A[3 * i + k]) > std::fabs(A[3 * p + k])) p = i;
+    for (int i = k + 1; i < n; ++i)
+      if (std::fabs(A[i + n * k]) > std::fabs(A[p + n * k])) p = i;
     if (p != k) {
-      for (int j = 0; j < 3; ++j) std::swap(A[3 * k + j], A[3 * p + j]);
+      for (int j = 0; j < n; ++j) std::swap(A[k + n * j], A[p + n * j]);
       std::swap(b[k], b[p]);
     }
-    for (int i = k + 1; i < 3; ++i) {
-      double f = A[3 * i + k] / A[3 * k + k];
-      for (int j = k; j < 3; ++j) A[3 * i + j] -= f * A[3 * k + j];
+    for (int i = k + 1; i < n; ++i) {
+      double f = A[i + n * k] / A[k + n * k];
+      for (int j = k; j < n; ++j) A[i + n * j] -= f * A[k + n * j];
       b[i] -= f * b[k];
     }
   }
-  for (int i = 2; i >= 0; --i) {
+  for (int i = n - 1; i >= 0; --i) {
     double s = b[i];
-    for (int j = i + 1; j < 3; ++j) s -= A[3 * i + j] * x[j];
-    x[i] = s / A[3 * i + i];
+    for (int j = i + 1; j < n; ++j) s -= A[i + n * j] * x[j];
+    x[i] = s / A[i + n * i];
   }
 }
-void solve2(const double* A, const double* b, double* x) {  // 2 x 2 row-major, partial pivoting
-  if (std::fabs(A[2]) > std::fabs(A[0])) {
-    double f = A[0] / A[2];
-    double a11 = A[1] - f * A[3], r = b[0] - f * b[1];
-    x[1] = r / a11;
-    x[0] = (b[1] - A[3] * x[1]) / A[2];
-  } else {
-    double f = A[2] / A[0];
-    double a11 = A[3] - f * A[1], r = b[1] - f * b[0];
-    x[1] = r / a11;
-    x[0] = (b[0] - A[1] * x[1]) / A[0];
-  }
+void cross3(const double* a, const double* b, double* c) {  // np.cross: a1 b2 - a2 b1, ...
+  c[0] = a[1] * b[2] - a[2] * b[1];
+  c[1] = a[2] * b[0] - a[0] * b[2];
+  c[2] = a[0] * b[1] - a[1] * b[0];
 }
 
 struct Frame {
@@ -306,6 +355,11 @@ class Loop {
       if (!step_fn[m].init(c.step_fn[m], c.step_work[m])) return false;
     if (!kin.init(c.kin_fn, c.kin_work)) return false;
     if (c.kinematic_estimator && !meas.init(c.meas_fn, c.meas_work)) return false;
+    g_ddot = reinterpret_cast<DdotFn>(c.blas_ddot);
+    g_dgemv = reinterpret_cast<DgemvFn>(c.blas_dgemv);
+    g_dgemm = reinterpret_cast<DgemmFn>(c.blas_dgemm);
+    g_dgesv = reinterpret_cast<DgesvFn>(c.lapack_dgesv);
+    if (!g_ddot || !g_dgemv || !g_dgemm || !g_dgesv) g_ddot = nullptr, g_dgemv = nullptr, g_dgemm = nullptr, g_dgesv = nullptr;
     hfa = reinterpret_cast<HfaStep>(c.hfa_step);
     hfa_ws = reinterpret_cast<hfa_workspace_t*>(c.hfa_workspace);
     if (!hfa || !hfa_ws) return false;
@@ -338,21 +392,16 @@ class Loop {
   // TerrainField.height
   double height(double px, double py, int index) const {
     const double* P = params(index);
-    double s = 0.0;
-    for (int k = 0; k < NOISE_K; ++k) s += P[3 + k] * std::sin(P[3 + NOISE_K + k] * px + P[3 + 2 * NOISE_K + k] * py + P[3 + 3 * NOISE_K + k]);
-    return P[0] + P[1] * px + P[2] * py + s;
+    double sn[NOISE_K];
+    for (int k = 0; k < NOISE_K; ++k) sn[k] = std::sin(P[3 + NOISE_K + k] * px + P[3 + 2 * NOISE_K + k] * py + P[3 + 3 * NOISE_K + k]);
+    return P[0] + P[1] * px + P[2] * py + np_dot(P + 3, sn, NOISE_K);
   }
   // TerrainField.normal (via gradient)
   void normal(double px, double py, int index, double* n) const {
     const double* P = params(index);
-    double gx = 0.0, gy = 0.0;
-    for (int k = 0; k < NOISE_K; ++k) {
-      double ck = P[3 + k] * std::cos(P[3 + NOISE_K + k] * px + P[3 + 2 * NOISE_K + k] * py + P[3 + 3 * NOISE_K + k]);
-      gx += ck * P[3 + NOISE_K + k];
-      gy += ck * P[3 + 2 * NOISE_K + k];
-    }
-    gx += P[1];
-    gy += P[2];
+    double cc[NOISE_K];
+    for (int k = 0; k < NOISE_K; ++k) cc[k] = P[3 + k] * std::cos(P[3 + NOISE_K + k] * px + P[3 + 2 * NOISE_K + k] * py + P[3 + 3 * NOISE_K + k]);
+    double gx = P[1] + np_dot(cc, P + 3 + NOISE_K, NOISE_K), gy = P[2] + np_dot(cc, P + 3 + 2 * NOISE_K, NOISE_K);
     n[0] = -gx;
     n[1] = -gy;
     n[2] = 1.0;
@@ -447,16 +496,23 @@ class Loop {
   }
   void apply_impulse(const double* MinvJt, const double* P) {  // _delassus.apply_impulse (MinvJt 9 x 3 row-major)
     double dnu[9];
-    for (int i = 0; i < 9; ++i) dnu[i] = MinvJt[3 * i] * P[0] + MinvJt[3 * i + 1] * P[1] + MinvJt[3 * i + 2] * P[2];
+    np_matvec(MinvJt, 9, 3, P, dnu);
     for (int i = 0; i < 3; ++i) x[3 + i] += dnu[i], x[15 + i] += dnu[3 + i], x[21 + i] += dnu[6 + i];
   }
 
   // contact.plastic_impact: writes the impulse, returns sliding; painleve flag, slip direction out.
+  // The 361-point grid is evaluated as numpy does it on arrays (gemm / gemv), the bisection and the
+  // final point as on 0-d arrays (gemv / dot), so every branch sees numpy's values.
+  static constexpr int kGrid = 361;
+  double grid_theta[kGrid], grid_cos[kGrid], grid_sin[kGrid], grid_dir[3 * kGrid], grid_WD[3 * kGrid], grid_den[kGrid];
+  double grid_imp[kGrid], grid_up[3 * kGrid], grid_ut1[kGrid], grid_ut2[kGrid], grid_cross[kGrid];
+  bool grid_ok[kGrid];
+
   bool plastic_impact(const double* W, const double* u_minus, const double* n, double mu, double* impulse, double* slip_dir,
                       bool* painleve) {
     double P[3], Pt[3];
-    double minus_u[3] = {-u_minus[0], -u_minus[1], -u_minus[2]};
-    solve3(W, minus_u, P);  // -solve(W, u) == solve(W, -u)
+    np_solve(W, u_minus, P, 3);
+    for (double& v : P) v = -v;  // P = -np.linalg.solve(W, u_minus)
     double P_n = dot3(P, n);
     for (int i = 0; i < 3; ++i) Pt[i] = P[i] - P_n * n[i];
     *painleve = false;
@@ -473,11 +529,11 @@ class Loop {
       double cross, impulse_n, s[3], u_plus[3];
       bool ok;
     };
-    auto sliding = [&](double theta) {
+    auto sliding = [&](double theta) {  // sliding(np.array(theta)): 0-d arrays
       Sample r;
       double cs = std::cos(theta), sn = std::sin(theta), direction[3], WD[3];
       for (int i = 0; i < 3; ++i) r.s[i] = cs * t1[i] + sn * t2[i], direction[i] = n[i] - mu * r.s[i];
-      matvec3(W, direction, WD);
+      matvec3(W, direction, WD);  // direction @ W.T: vector_matrix on the F-contiguous W.T, gemv(ColMajor, Trans) of W's memory
       double denominator = dot3(WD, n);
       r.impulse_n = -u_n / denominator;
       for (int i = 0; i < 3; ++i) r.u_plus[i] = u_minus[i] + r.impulse_n * WD[i];
@@ -487,39 +543,58 @@ class Loop {
       r.ok = denominator > 1e-12 && r.impulse_n >= 0 && along > 0;
       return r;
     };
+    // The grid: np.linspace(0, 2 pi, 361) (k * step, the last point exactly 2 pi), then sliding(grid) on arrays.
+    const double step = (2 * M_PI) / 360.0;
+    for (int k = 0; k < kGrid; ++k) {
+      grid_theta[k] = k * step + 0.0;
+      grid_cos[k] = std::cos(grid_theta[k]);
+      grid_sin[k] = std::sin(grid_theta[k]);
+    }
+    grid_theta[kGrid - 1] = 2 * M_PI;
+    grid_cos[kGrid - 1] = std::cos(grid_theta[kGrid - 1]);
+    grid_sin[kGrid - 1] = std::sin(grid_theta[kGrid - 1]);
+    for (int k = 0; k < kGrid; ++k)
+      for (int i = 0; i < 3; ++i) grid_dir[3 * k + i] = n[i] - mu * (grid_cos[k] * t1[i] + grid_sin[k] * t2[i]);
+    np_gemm(grid_dir, W, true, kGrid, 3, 3, grid_WD);  // direction @ W.T (W.T is W's memory, transposed)
+    np_matvec(grid_WD, kGrid, 3, n, grid_den);
+    for (int k = 0; k < kGrid; ++k) {
+      grid_imp[k] = -u_n / grid_den[k];
+      for (int i = 0; i < 3; ++i) grid_up[3 * k + i] = u_minus[i] + grid_imp[k] * grid_WD[3 * k + i];
+    }
+    np_matvec(grid_up, kGrid, 3, t1, grid_ut1);
+    np_matvec(grid_up, kGrid, 3, t2, grid_ut2);
+    for (int k = 0; k < kGrid; ++k) {
+      grid_cross[k] = grid_ut1[k] * grid_sin[k] - grid_ut2[k] * grid_cos[k];
+      double along = grid_ut1[k] * grid_cos[k] + grid_ut2[k] * grid_sin[k];
+      grid_ok[k] = grid_den[k] > 1e-12 && grid_imp[k] >= 0 && along > 0;
+    }
     auto sign = [](double v) { return std::isnan(v) ? NAN : (double)((v > 0) - (v < 0)); };
     auto same_sign = [](double a, double b) { return a == a && b == b && (a > 0) == (b > 0) && (a < 0) == (b < 0); };
-    const double step = 2 * M_PI / 360.0;  // np.linspace(0, 2 pi, 361)
     bool have = false;
     double best_loss = 0;
-    Sample prev = sliding(0.0);
-    for (int k = 0; k < 360; ++k) {
-      double a = k * step, b = (k + 1 == 360) ? 2 * M_PI : (k + 1) * step;
-      Sample next = sliding(b);
-      double sa = sign(prev.cross), sb = sign(next.cross);
-      if (prev.ok && next.ok && !(sa == sb)) {
-        double fa = prev.cross;
-        for (int it = 0; it < 60; ++it) {
-          double m = 0.5 * (a + b);
-          double fm = sliding(m).cross;
-          if (same_sign(fm, fa)) a = m, fa = fm;
-          else b = m;
-        }
-        Sample r = sliding(0.5 * (a + b));
-        if (r.ok) {
-          double imp[3], WI[3];
-          for (int i = 0; i < 3; ++i) imp[i] = r.impulse_n * (n[i] - mu * r.s[i]);
-          matvec3(W, imp, WI);
-          double loss = -(dot3(imp, u_minus) + 0.5 * dot3(imp, WI));
-          if (!have || loss > best_loss) {
-            have = true;
-            best_loss = loss;
-            std::memcpy(impulse, imp, sizeof imp);
-            std::memcpy(slip_dir, r.s, sizeof r.s);
-          }
-        }
+    for (int k = 0; k + 1 < kGrid; ++k) {
+      double sa = sign(grid_cross[k]), sb = sign(grid_cross[k + 1]);
+      if (!(grid_ok[k] && grid_ok[k + 1] && sa != sb)) continue;  // NaN != NaN, as numpy's sign comparison
+      double a = grid_theta[k], b = grid_theta[k + 1], fa = grid_cross[k];
+      for (int it = 0; it < 60; ++it) {
+        double m = 0.5 * (a + b);
+        double fm = sliding(m).cross;
+        if (same_sign(fm, fa)) a = m, fa = fm;
+        else b = m;
       }
-      prev = next;
+      Sample r = sliding(0.5 * (a + b));
+      if (!r.ok) continue;
+      double imp[3], half[3], hW[3];
+      for (int i = 0; i < 3; ++i) imp[i] = r.impulse_n * (n[i] - mu * r.s[i]);
+      for (int i = 0; i < 3; ++i) half[i] = 0.5 * imp[i];
+      np_vecmat(half, W, 3, 3, hW);  // ((0.5 * impulse) @ W) @ impulse
+      double loss = -(dot3(imp, u_minus) + dot3(hW, imp));
+      if (!have || loss > best_loss) {
+        have = true;
+        best_loss = loss;
+        std::memcpy(impulse, imp, sizeof imp);
+        std::memcpy(slip_dir, r.s, sizeof r.s);
+      }
     }
     if (!have) {
       std::memcpy(impulse, P, sizeof P);
@@ -598,19 +673,18 @@ class Loop {
       double W[9], MinvJt[27], P[3];
       std::memcpy(W, k2 + 6, sizeof W);
       std::memcpy(MinvJt, k2 + 15, sizeof MinvJt);
-      if (rigid) {
-        double mu_[3] = {-u_foot[0], -u_foot[1], -u_foot[2]};
-        solve3(W, mu_, P);
-      } else {
-        const double* T[2] = {frame.t1, frame.t2};
-        double TWT[4], rhs[2], WT[2][3], y[2];
-        for (int j = 0; j < 2; ++j) matvec3(W, T[j], WT[j]);
-        for (int i = 0; i < 2; ++i) {
-          for (int j = 0; j < 2; ++j) TWT[2 * i + j] = dot3(T[i], WT[j]);
-          rhs[i] = dot3(T[i], u_foot);
-        }
-        solve2(TWT, rhs, y);
-        for (int i = 0; i < 3; ++i) P[i] = -(T[0][i] * y[0] + T[1][i] * y[1]);
+      if (rigid) {  // P = -np.linalg.solve(W, u_foot)
+        np_solve(W, u_foot, P, 3);
+        for (double& v : P) v = -v;
+      } else {  // T = tangents.T; P = -T @ np.linalg.solve(T.T @ W @ T, T.T @ u_foot)
+        double tangents[6], TW[6], TWT[4], rhs[2], y[2], minus_tangents[6];
+        for (int i = 0; i < 3; ++i) tangents[i] = frame.t1[i], tangents[3 + i] = frame.t2[i];
+        np_gemm(tangents, W, false, 2, 3, 3, TW);    // T.T @ W (T.T is the C-contiguous tangents)
+        np_gemm(TW, tangents, true, 2, 2, 3, TWT);   // (...) @ T (T: the F-contiguous view tangents.T)
+        np_matvec(tangents, 2, 3, u_foot, rhs);      // T.T @ u_foot
+        np_solve(TWT, rhs, y, 2);
+        for (int i = 0; i < 6; ++i) minus_tangents[i] = -tangents[i];  // -T keeps T's F layout: the memory of -tangents
+        np_transposed_matvec(minus_tangents, 2, 3, y, P);              // (-T) @ y
       }
       apply_impulse(MinvJt, P);
       mode = rigid ? RIGID_STICK : COMPLIANT_STICK;
@@ -1159,4 +1233,21 @@ CL_API int cl_run(void* handle, const cl_block_t* block, cl_status_t* status) {
   L->save_status();
   *status = L->st;
   return (int)L->st.error;
+}
+
+// Tests only (tests/test_compiled_loop.py): the ported contact.plastic_impact with numpy's BLAS / LAPACK (blas: ddot, dgemv,
+// dgemm, dgesv, or nulls). out (8): impulse (3), slip direction (3), sliding, painleve.
+CL_API void cl_test_plastic_impact(void* const* blas, const double* W, const double* u, const double* n, double mu, double* out) {
+  g_ddot = reinterpret_cast<DdotFn>(blas[0]);
+  g_dgemv = reinterpret_cast<DgemvFn>(blas[1]);
+  g_dgemm = reinterpret_cast<DgemmFn>(blas[2]);
+  g_dgesv = reinterpret_cast<DgesvFn>(blas[3]);
+  Loop* L = new Loop();
+  bool painleve = false;
+  double slip[3] = {0, 0, 0};
+  bool sliding = L->plastic_impact(W, u, n, mu, out, slip, &painleve);
+  for (int i = 0; i < 3; ++i) out[3 + i] = slip[i];
+  out[6] = sliding;
+  out[7] = painleve;
+  delete L;
 }

@@ -92,6 +92,7 @@ class CompiledLoopConfig(ctypes.Structure):
     _fields_ = [
         ("step_fn", _P * _N_MODES), ("step_work", _P * _N_MODES), ("kin_fn", _P), ("kin_work", _P),
         ("meas_fn", _P), ("meas_work", _P), ("hfa_step", _P), ("hfa_workspace", _P),
+        ("blas_ddot", _P), ("blas_dgemv", _P), ("blas_dgemm", _P), ("lapack_dgesv", _P),
         ("n_patches", _I), ("terrain_params", _D * (MAX_PATCHES * PATCH_PARAMS)), ("patch_law", _D * (MAX_PATCHES * 5)),
         ("patch_rect", _D * (MAX_PATCHES * 4)), ("patch_bounded", _I * MAX_PATCHES), ("max_step", _D * (_N_MODES * MAX_PATCHES)),
         ("mode_rank", _I * _N_MODES), ("n_events", _I * (_N_MODES * MAX_PATCHES)),
@@ -214,6 +215,8 @@ def load_library() -> ctypes.CDLL:
     for name in ("cl_start", "cl_run"):
         getattr(lib, name).restype = ctypes.c_int
         getattr(lib, name).argtypes = [_P, ctypes.POINTER(CompiledLoopBlock), ctypes.POINTER(CompiledLoopStatus)]
+    lib.cl_test_plastic_impact.restype = None
+    lib.cl_test_plastic_impact.argtypes = [_P, _P, _P, _P, _D, _P]
     from hopopt.codegen.onboard import HFAOutputs
 
     sizes = {
@@ -225,6 +228,69 @@ def load_library() -> ctypes.CDLL:
         raise LoopUnavailable(f"compiled_loop.cpp and compiled_loop.py disagree on the struct layout (C, Python): {wrong}")
     _loaded["lib"] = lib
     return lib
+
+
+_BLAS_NAMES = ("scipy_cblas_ddot64_", "scipy_cblas_dgemv64_", "scipy_cblas_dgemm64_", "scipy_dgesv_64_")  # ILP64 scipy-openblas
+
+
+def _blas_candidates() -> list[Path]:
+    """numpy's bundled OpenBLAS (wheels: numpy.libs/), else any OpenBLAS this process has loaded (/proc/self/maps)."""
+    import numpy
+
+    found = sorted(Path(numpy.__file__).resolve().parent.parent.glob("numpy.libs/libscipy_openblas*.so*"))
+    try:
+        with open("/proc/self/maps") as maps:
+            found += sorted({Path(line.split()[-1]) for line in maps if "openblas" in line.lower() and "/" in line})
+    except OSError:
+        pass
+    return found
+
+
+def numpy_blas() -> tuple[int, int, int, int] | None:
+    """Addresses of the cblas_ddot, cblas_dgemv, cblas_dgemm and dgesv numpy computes with, or None.
+
+    Used only when they reproduce numpy's own results on a few random
+    products and solves (checked here), so the C++ resets compute what the
+    Python resets compute, bit for bit. None (another BLAS, a 32-bit-int
+    build): the C++ loops are used, equal to rounding.
+    """
+    if "blas" in _loaded:
+        return _loaded["blas"]
+    import numpy.linalg  # noqa: F401  (loads numpy's BLAS into the process)
+
+    result = None
+    for path in _blas_candidates():
+        try:
+            lib = ctypes.CDLL(str(path))
+            fns = [getattr(lib, name) for name in _BLAS_NAMES]
+        except (OSError, AttributeError):
+            continue
+        ddot, dgemv, dgemm, dgesv = fns
+        ddot.restype, ddot.argtypes = _D, [_I, _P, _I, _P, _I]
+        dgemv.restype, dgemv.argtypes = None, [ctypes.c_int, ctypes.c_int, _I, _I, _D, _P, _I, _P, _I, _D, _P, _I]
+        dgemm.restype = None
+        dgemm.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, _I, _I, _I, _D, _P, _I, _P, _I, _D, _P, _I]
+        dgesv.restype, dgesv.argtypes = None, [_P] * 8
+        rng = np.random.default_rng(12345)
+        same = True
+        for _ in range(50):
+            x, y, A, b = rng.standard_normal(3), rng.standard_normal(3), rng.standard_normal((9, 3)), rng.standard_normal(3)
+            W = rng.standard_normal((3, 3))
+            out, C = np.zeros(9), np.zeros((2, 3))
+            dgemv(102, 112, 3, 9, 1.0, A.ctypes.data, 3, x.ctypes.data, 1, 0.0, out.ctypes.data, 1)
+            dgemm(101, 111, 111, 2, 3, 3, 1.0, A.ctypes.data, 3, W.ctypes.data, 3, 0.0, C.ctypes.data, 3)
+            F, B = np.array(W, order="F"), b.copy()
+            n, one, info, ipiv = ctypes.c_int64(3), ctypes.c_int64(1), ctypes.c_int64(0), np.zeros(3, np.int64)
+            dgesv(ctypes.byref(n), ctypes.byref(one), F.ctypes.data, ctypes.byref(n), ipiv.ctypes.data, B.ctypes.data,
+                  ctypes.byref(n), ctypes.byref(info))  # fmt: skip
+            same = same and ddot(3, x.ctypes.data, 1, y.ctypes.data, 1) == x @ y and np.array_equal(out, A @ x)
+            same = same and np.array_equal(C, A[:2] @ W) and np.array_equal(B, np.linalg.solve(W, b))
+        if same:
+            result = tuple(ctypes.cast(f, _P).value for f in fns)
+            _loaded["blas_lib"] = lib
+            break
+    _loaded["blas"] = result
+    return result
 
 
 def _casadi_symbols(function) -> tuple[int, int, ctypes.CDLL]:
@@ -287,6 +353,10 @@ class CompiledLoop:
             self._keep.append(lib)
         onboard = controller.onboard
         cfg.hfa_step, cfg.hfa_workspace = onboard.c_step_address, onboard.c_workspace_address
+        blas = numpy_blas()
+        self.numpy_exact = blas is not None  # the ported resets use numpy's own BLAS / LAPACK (bit for bit)
+        if blas is not None:
+            cfg.blas_ddot, cfg.blas_dgemv, cfg.blas_dgemm, cfg.lapack_dgesv = blas
         # Terrain and the per-(mode, patch) tables, from the plant's own objects.
         cfg.n_patches = n
         flat = np.asarray(terrain.params, dtype=float).ravel()
