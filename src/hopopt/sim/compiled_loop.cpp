@@ -166,6 +166,7 @@ typedef struct cl_status {
   double wind_gust[3], wind_velocity[3];
   // profile (s, accumulated over the run when config.profile): plant Functions, whole advance, estimator, hfa_step, cl_run
   double prof_plant_s, prof_advance_s, prof_estimator_s, prof_hfa_s, prof_run_s;
+  double prof_plant_advance_s;  // the part of prof_plant_s spent inside the integrator (the rest: plant.check)
 } cl_status_t;
 
 }  // extern "C"
@@ -1120,13 +1121,17 @@ class Loop {
     double* aux_row = B.aux + NAUX * row;
     double scratch[NAUX];
     auto tic_adv = std::chrono::steady_clock::now();
+    double plant_before = st.prof_plant_s;
     if (delay > 0 && !late) {
       advance(u_prev, t, t_apply, aux_row);
       if (!st.error) advance(u_new, t_apply, t_next, scratch);  // a = t_apply: not before t_apply
     } else {
       advance(t < t_apply ? u_prev : u_new, t, t_next, aux_row);
     }
-    if (c.profile) st.prof_advance_s += std::chrono::duration<double>(std::chrono::steady_clock::now() - tic_adv).count();
+    if (c.profile) {
+      st.prof_advance_s += std::chrono::duration<double>(std::chrono::steady_clock::now() - tic_adv).count();
+      st.prof_plant_advance_s += st.prof_plant_s - plant_before;
+    }
     if (st.error) return;
     if (casadi_error) {
       st.error = 4;

@@ -131,7 +131,7 @@ class CompiledLoopStatus(ctypes.Structure):
         ("hfa_t_last_valid", _I), ("hfa_t_last", _D), ("bad_actuation", _D * 6), ("est_stance", _I), ("est_anchor_t", _D),
         ("est_t_last", _D), ("est_anchor_p", _D * 3), ("est_anchor_v", _D * 3), ("est_p", _D * 3), ("wind_gust", _D * 3),
         ("wind_velocity", _D * 3), ("prof_plant_s", _D), ("prof_advance_s", _D), ("prof_estimator_s", _D), ("prof_hfa_s", _D),
-        ("prof_run_s", _D),
+        ("prof_run_s", _D), ("prof_plant_advance_s", _D),
     ]  # fmt: skip
 
 
@@ -629,9 +629,14 @@ class CompiledLoop:
         }  # fmt: skip
 
     def profile(self) -> dict:
-        """Wall time (s) by part, over the run (plant Functions, integrator without them, estimator, hfa_step, hand-over, total in C++)."""
+        """Wall time (s) by part over the run (config.profile): plant Functions (steps, kinematics), the integrator
+        and resets without them, estimator, hfa_step, the rest of the C++ ticks, the Python hand-over between calls,
+        and the C++ total."""
         st = self.status
+        plant_outside = st.prof_plant_s - st.prof_plant_advance_s  # plant.check's kinematics
         return {
-            "plant_s": st.prof_plant_s, "integrator_s": st.prof_advance_s - st.prof_plant_s, "estimator_s": st.prof_estimator_s,
-            "hfa_step_s": st.prof_hfa_s, "compiled_total_s": st.prof_run_s, "handover_s": self.handover_s,
+            "plant_s": st.prof_plant_s, "integrator_s": st.prof_advance_s - st.prof_plant_advance_s,
+            "estimator_s": st.prof_estimator_s, "hfa_step_s": st.prof_hfa_s,
+            "rest_of_tick_s": st.prof_run_s - st.prof_advance_s - st.prof_estimator_s - st.prof_hfa_s - plant_outside,
+            "compiled_total_s": st.prof_run_s, "handover_s": self.handover_s,
         }  # fmt: skip
