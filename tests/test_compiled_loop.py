@@ -97,7 +97,7 @@ def _numpy_exact() -> bool:
     return numpy_blas() is not None
 
 
-@pytest.mark.parametrize("scenario", ["indoor", "outdoor"])
+@pytest.mark.parametrize("scenario", ["indoor", "outdoor", "push"])
 def test_whole_scenario_is_the_same_run(params, scenario):
     # With numpy's own BLAS / LAPACK in the ported resets, every operation is the Python engine's: the whole
     # scenario (9.4 s indoor with its Zeno events, 13 s outdoor across grass and wood) is the same run, bit for bit.
@@ -121,6 +121,24 @@ def test_seeds_agree_on_hops_and_survival(params, scenario):
             _assert_same_run(a, b, tol=0.0)
         else:
             assert abs(len(hop_touchdowns(a.log)) - len(hop_touchdowns(b.log))) <= 1, seed
+
+
+def test_overlapping_pushes_on_a_rigid_floor(params):
+    # Three pushes, two of them at once on rotor arms (the lumped CoM force and moment), one starting
+    # mid-tick, during indoor hopping: the pushes' start and end split the ticks in both engines alike.
+    from dataclasses import replace
+
+    from hopopt.sim.scenario import PushSpec
+
+    scenario = replace(load_scenario("indoor"), pushes=(
+        PushSpec(0.4013, 0.05, (0.0, 0.0, -20.0), "rotor_1"),
+        PushSpec(0.42, 0.03, (5.0, -3.0, 0.0), "rotor_2"),
+        PushSpec(0.9, 0.1, (30.0, 0.0, 0.0), "trunk"),
+    ))  # fmt: skip
+    a = _run(params, scenario, "python", duration=1.5)
+    b = _run(params, scenario, "compiled", duration=1.5)
+    _assert_same_run(a, b, tol=0.0 if _numpy_exact() else 1e-9)
+    assert len(b.meta["pushes"]) == 3
 
 
 def test_ported_plastic_impact_is_numpy_bit_for_bit():
@@ -162,8 +180,6 @@ def test_refusals_name_the_feature(params):
         simulate(params, "indoor", twin, plant="multibody", engine="compiled", progress=False, duration=0.01)
     with pytest.raises(ValueError, match="onboard HFA twin"):
         simulate(params, "indoor", ControllerOff(), engine="compiled", progress=False, duration=0.01)
-    with pytest.raises(ValueError, match="pushes"):
-        simulate(params, "push", twin, engine="compiled", progress=False, duration=0.01)
     with pytest.raises(ValueError, match="fault injection"):
         simulate(params, FAULT_SCENARIO, twin, engine="compiled", progress=False, duration=0.01)
     with pytest.raises(ValueError, match="plant options"):

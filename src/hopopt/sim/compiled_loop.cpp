@@ -17,6 +17,7 @@
 // Memory: everything is allocated in cl_create (std::vector sized once);
 // cl_start / cl_run allocate nothing (the block buffers are the caller's).
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdint>
@@ -41,6 +42,7 @@ constexpr int NZ = NX + NU + NC + 1;  // the step Functions' input (x, u, c, h)
 constexpr int N_MODES = 5;
 constexpr int FLIGHT = 0, RIGID_STICK = 1, RIGID_SLIP = 2, COMPLIANT_STICK = 3, COMPLIANT_SLIP = 4;
 constexpr int MAX_PATCHES = 16;
+constexpr int MAX_PUSHES = 32;
 constexpr int MAX_EVENTS = 2 + MAX_PATCHES;  // events of one (mode, patch)
 // Event names (hopopt/sim/compiled_loop.py EVENT_NAMES): fixed ones, then per patch.
 constexpr int EV_TOUCHDOWN = 0, EV_LIFTOFF = 1, EV_SLIP = 2, EV_STICK = 3, EV_ZENO = 4, EV_PATCH0 = 5;
@@ -105,6 +107,9 @@ typedef struct cl_config {
   int64_t has_wind, has_gusts;
   double wind_mean[3];
   double gust_a, gust_b, drag_coefficient;
+  // pushes (DisturbanceModel.pushes: sorted by start): start, end (s), force (N, W), point (m, B)
+  int64_t n_pushes;
+  double push_start[MAX_PUSHES], push_end[MAX_PUSHES], push_force[3 * MAX_PUSHES], push_point[3 * MAX_PUSHES];
   // fall detector
   double body_points[21];
   double fall_angle;
@@ -1025,6 +1030,38 @@ class Loop {
     return false;
   }
 
+  // DisturbanceModel.push_inputs(t, R) applied to u as loop.py does (R: the trunk's current attitude, sv.R).
+  // Returns false when no push is active (u is used as it is).
+  double u_push[NU];
+  bool push_inputs(double t, const double* u, double* out) {
+    double F_point[3] = {0, 0, 0}, r_point[3] = {0, 0, 0}, F_extra[3] = {0, 0, 0}, tau_extra[3] = {0, 0, 0};
+    bool first = true;
+    for (int j = 0; j < c.n_pushes; ++j) {
+      if (!(c.push_start[j] <= t && t < c.push_end[j])) continue;
+      const double *force = c.push_force + 3 * j, *point = c.push_point + 3 * j;
+      if (first) {
+        for (int i = 0; i < 3; ++i) F_point[i] = force[i], r_point[i] = point[i];
+        first = false;
+      } else {
+        double Rp[3], m[3];
+        matvec3(x + 6, point, Rp);  // R @ push.point
+        cross3(Rp, force, m);
+        for (int i = 0; i < 3; ++i) F_extra[i] = F_extra[i] + force[i], tau_extra[i] = tau_extra[i] + m[i];
+      }
+    }
+    bool active = false;
+    for (int i = 0; i < 3; ++i) active = active || F_point[i] != 0.0 || F_extra[i] != 0.0;
+    if (!active) return false;
+    std::memcpy(out, u, NU * sizeof(double));
+    for (int i = 0; i < 3; ++i) {
+      out[6 + i] += F_extra[i];
+      out[9 + i] += tau_extra[i];
+      out[12 + i] = F_point[i];
+      out[15 + i] = r_point[i];
+    }
+    return true;
+  }
+
   // ---------------------------------------------------------------- one tick (loop.py simulate, the body of `for k in range(n_ticks)`)
   void tick(int64_t row) {
     const cl_block_t& B = *blk;
@@ -1122,11 +1159,28 @@ class Loop {
     double scratch[NAUX];
     auto tic_adv = std::chrono::steady_clock::now();
     double plant_before = st.prof_plant_s;
-    if (delay > 0 && !late) {
-      advance(u_prev, t, t_apply, aux_row);
-      if (!st.error) advance(u_new, t_apply, t_next, scratch);  // a = t_apply: not before t_apply
+    // The input segments: push starts and ends inside the tick split it too (loop.py: breaks, cuts).
+    double cuts[3 + 2 * MAX_PUSHES];
+    int n_cuts = 0, n_breaks = 0;
+    for (int j = 0; j < c.n_pushes; ++j)
+      for (double sb : {c.push_start[j], c.push_end[j]})
+        if (t < sb && sb < t_next) cuts[n_cuts++] = sb, ++n_breaks;
+    if (n_breaks > 0) {
+      cuts[n_cuts++] = t;
+      cuts[n_cuts++] = t_next;
+      if (delay > 0 && !late) cuts[n_cuts++] = t_apply;
+      std::sort(cuts, cuts + n_cuts);
+      n_cuts = (int)(std::unique(cuts, cuts + n_cuts) - cuts);
+    } else if (delay > 0 && !late) {
+      cuts[0] = t, cuts[1] = t_apply, cuts[2] = t_next, n_cuts = 3;
     } else {
-      advance(t < t_apply ? u_prev : u_new, t, t_next, aux_row);
+      cuts[0] = t, cuts[1] = t_next, n_cuts = 2;
+    }
+    for (int j = 0; j + 1 < n_cuts && !st.error; ++j) {
+      double a = cuts[j], b = cuts[j + 1];
+      const double* u = a < t_apply ? u_prev : u_new;
+      if (c.n_pushes && push_inputs(0.5 * (a + b), u, u_push)) u = u_push;
+      advance(u, a, b, j == 0 ? aux_row : scratch);
     }
     if (c.profile) {
       st.prof_advance_s += std::chrono::duration<double>(std::chrono::steady_clock::now() - tic_adv).count();

@@ -29,19 +29,30 @@ same order, and passed in: the values are those of the Python engine.
 Supported: the SRB plant, the onboard twin (`OnboardHFAController`, any
 build options), ideal or realistic sensing (any `SensingPreset`), modeled
 compute timing, rigid and compliant patches with height noise and patch
-events, wind, any integrator settings, log_every, stop_on_fall,
-propellers_enabled, progress, interrupts (whole blocks are handed over, so
-an interrupt stops at the end of the block running). Refused before the run
+events, wind, pushes (up to `MAX_PUSHES`, overlapping ones included), any
+integrator settings, log_every, stop_on_fall, propellers_enabled, progress,
+interrupts (whole blocks are handed over, so an interrupt stops at the end
+of the block running, at most 2048 ticks later). Refused before the run
 starts, with ValueError naming the feature (`check_supported`): the
 multibody plant, any other controller (a Python controller, a shadowed
-twin, a subclass with its own step), pushes, faults, plant options,
+twin, a subclass with its own step), fault injection, plant options,
 wallclock timing, more than `MAX_PATCHES` patches, `HOPOPT_NO_JIT`.
 
 Equality with the Python engine: the plant's Functions and `hfa_step` are
-the same machine code and the random draws the same values; the hand-ported
-numpy parts sum small dot products sequentially where numpy uses BLAS, so
-states agree to rounding and drift apart only as the dynamics amplify it
-(`tests/test_compiled_loop.py`).
+the same machine code, the random draws the same values, the scalar
+arithmetic the same operations in the same order, and the small linear
+algebra of the resets (plastic impact, re-anchoring, slip directions, terrain
+normals) calls the BLAS / LAPACK numpy is linked with, with the arguments
+numpy's matmul / dot / linalg.solve pass (`numpy_blas`, checked against numpy
+when loaded). Runs are then the Python engine's bit for bit (whole indoor,
+outdoor and push scenarios, `tests/test_compiled_loop.py`). Where numpy's
+BLAS cannot be called (another BLAS build), plain loops are used and the
+states agree to rounding; the hybrid dynamics then amplify that (each
+impact, through the 1e-10 s event brackets) and long runs part, so only
+statistics (hops, survival) agree.
+
+Profiling (benchmarks): with `HOPOPT_PROFILE_LOOP=1` in the environment the
+C++ loop times its parts and `meta["compiled_profile"]` holds them (s).
 """
 
 from __future__ import annotations
@@ -69,6 +80,7 @@ RUNTIME = Path(__file__).resolve().parent.parent / "codegen" / "runtime"  # hfa_
 _FLAGS = ("-std=c++17", "-O2", "-ffp-contract=off", "-fPIC", "-shared", "-fvisibility=hidden")
 
 MAX_PATCHES = 16  # compiled_loop.cpp MAX_PATCHES
+MAX_PUSHES = 32  # compiled_loop.cpp MAX_PUSHES
 _MAX_EVENTS = 2 + MAX_PATCHES
 _N_MODES = 5
 _EV_D, _EV_I = 12, 8 + _MAX_EVENTS
@@ -106,6 +118,8 @@ class CompiledLoopConfig(ctypes.Structure):
         ("l0", _D), ("l_td", _D), ("g", _D * 3), ("half_g", _D * 3), ("attitude_bias", _D * 3), ("gyro_bias", _D * 3),
         ("tick_lognormal", _I), ("tick_fixed_s", _D), ("tick_scale_s", _D), ("tick_sigma", _D),
         ("has_wind", _I), ("has_gusts", _I), ("wind_mean", _D * 3), ("gust_a", _D), ("gust_b", _D), ("drag_coefficient", _D),
+        ("n_pushes", _I), ("push_start", _D * MAX_PUSHES), ("push_end", _D * MAX_PUSHES), ("push_force", _D * (3 * MAX_PUSHES)),
+        ("push_point", _D * (3 * MAX_PUSHES)),
         ("body_points", _D * 21), ("fall_angle", _D), ("h_des_hfa", _D), ("h_des_log", _D), ("profile", _I),
     ]  # fmt: skip
 
@@ -155,8 +169,8 @@ def check_supported(params, scenario, controller, plant: str, plant_options, tim
         raise ValueError(f"engine='compiled' does not support plant options (got {sorted(plant_options)}); use engine='python'")
     if scenario.faults:
         raise ValueError("engine='compiled' does not support fault injection (the scenario has [[fault]] entries); use engine='python'")
-    if scenario.disturbances(params).pushes:
-        raise ValueError("engine='compiled' does not support pushes (the scenario has pushes); use engine='python'")
+    if len(scenario.disturbances(params).pushes) > MAX_PUSHES:
+        raise ValueError(f"engine='compiled' supports at most {MAX_PUSHES} pushes (got {len(scenario.disturbances(params).pushes)})")
     if timing_model.mode != "modeled":
         raise ValueError(f"engine='compiled' supports modeled compute timing only (got timing mode {timing_model.mode!r})")
     if terrain_patches > MAX_PATCHES:
@@ -414,6 +428,12 @@ class CompiledLoop:
             a = math.exp(-self.period / wind.gust_time_constant)  # DisturbanceModel.advance_wind(period)
             cfg.gust_a, cfg.gust_b = a, wind.gust_std * math.sqrt(1 - a * a)
             cfg.drag_coefficient = 0.5 * AIR_DENSITY * wind.drag_area  # wind_force: 0.5 rho C_d A |w - v| (w - v)
+        pushes = disturbances.pushes  # sorted by start, as DisturbanceModel evaluates them
+        cfg.n_pushes = len(pushes)
+        for j, push in enumerate(pushes):
+            cfg.push_start[j], cfg.push_end[j] = push.start, push.end
+            cfg.push_force[3 * j : 3 * j + 3] = np.asarray(push.force, float).tolist()
+            cfg.push_point[3 * j : 3 * j + 3] = np.asarray(push.point, float).tolist()
         cfg.body_points[:] = np.asarray(body_points, float).ravel().tolist()
         cfg.fall_angle = fall_angle
         cfg.h_des_hfa = 0.0 if schedule.h_des is None else float(schedule.h_des)  # OnboardHFAController: None crosses as 0

@@ -252,9 +252,11 @@ def simulate(
     engine: "python" (default) runs the ticks in this loop; "compiled" runs
     whole ticks in C++ (`hopopt.sim.compiled_loop`: the SRB plant with the
     onboard HFA twin, `OnboardHFAController`) and returns the same
-    `SimResult`; what it does not support (the multibody plant, another
-    controller, pushes, faults, plant options, wallclock timing) is refused
-    with ValueError before the run starts. `meta["engine"]` says which ran.
+    `SimResult`, the Python engine's run bit for bit where numpy's BLAS can
+    be called from C++; what it does not support (the multibody plant,
+    another controller, fault injection, plant options, wallclock timing)
+    is refused with ValueError before the run starts. `meta["engine"]` says
+    which ran.
     """
     if not isinstance(params, Params):
         raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
