@@ -49,6 +49,8 @@ def _assert_same_run(a, b, tol=1e-9):
         assert abs(x.t - y.t) <= tol, (x, y)
         assert (x.mode_from, x.mode_to) == (y.mode_from, y.mode_to)
         assert x.info.keys() == y.info.keys()
+        if tol == 0.0:
+            assert x.info == y.info, (x, y)
     assert a.log.names == b.log.names
     for name in a.log.reproducible_names:
         x, y = a.log[name], b.log[name]
