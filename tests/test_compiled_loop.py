@@ -16,7 +16,7 @@ from hopopt.sim.scenario import load_scenario
 
 pytest.importorskip("ctypes")
 
-FAULT_SCENARIO = Path(hopopt.__file__).parent / "configs" / "scenarios" / "fault_rotor_stuck.toml"
+SCENARIOS = Path(hopopt.__file__).parent / "configs" / "scenarios"
 
 
 @pytest.fixture(scope="module")
@@ -99,15 +99,22 @@ def _numpy_exact() -> bool:
     return numpy_blas() is not None
 
 
-@pytest.mark.parametrize("scenario", ["indoor", "outdoor", "push"])
+@pytest.mark.parametrize("scenario", ["indoor", "outdoor", "push", "fault_rotor_stuck", "fault_latency_spike"])
 def test_whole_scenario_is_the_same_run(params, scenario):
     # With numpy's own BLAS / LAPACK in the ported resets, every operation is the Python engine's: the whole
-    # scenario (9.4 s indoor with its Zeno events, 13 s outdoor across grass and wood) is the same run, bit for bit.
+    # scenario (9.4 s indoor with its Zeno events, 13 s outdoor across grass and wood, the pushes, a rotor stuck
+    # until the fall, a latency spike with late ticks) is the same run, bit for bit.
     if not _numpy_exact():
         pytest.skip("numpy's BLAS is not one the compiled loop can call: the engines agree to rounding only")
+    if scenario.startswith("fault_"):
+        scenario = SCENARIOS / f"{scenario}.toml"
     a = _run(params, scenario, "python")
     b = _run(params, scenario, "compiled")
     _assert_same_run(a, b, tol=0.0)
+    if "fault" in str(scenario):
+        assert b.meta["faults"] and (b["fault_active"] > 0).any()
+    if "latency" in str(scenario):
+        assert b.meta["late_ticks"] > 0
 
 
 @pytest.mark.parametrize("scenario", ["indoor", "outdoor"])
@@ -182,8 +189,9 @@ def test_refusals_name_the_feature(params):
         simulate(params, "indoor", twin, plant="multibody", engine="compiled", progress=False, duration=0.01)
     with pytest.raises(ValueError, match="onboard HFA twin"):
         simulate(params, "indoor", ControllerOff(), engine="compiled", progress=False, duration=0.01)
-    with pytest.raises(ValueError, match="fault injection"):
-        simulate(params, FAULT_SCENARIO, twin, engine="compiled", progress=False, duration=0.01)
+    for kind in ("encoder_dropout", "encoder_freeze", "imu_spike"):
+        with pytest.raises(ValueError, match=f"fault kinds {kind}"):
+            simulate(params, SCENARIOS / f"fault_{kind}.toml", twin, engine="compiled", progress=False, duration=0.01)
     with pytest.raises(ValueError, match="plant options"):
         simulate(params, "indoor", twin, engine="compiled", plant_options={"step_scale": 0.5}, progress=False, duration=0.01)
     with pytest.raises(ValueError, match="modeled compute timing"):

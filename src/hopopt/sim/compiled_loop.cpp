@@ -43,6 +43,7 @@ constexpr int N_MODES = 5;
 constexpr int FLIGHT = 0, RIGID_STICK = 1, RIGID_SLIP = 2, COMPLIANT_STICK = 3, COMPLIANT_SLIP = 4;
 constexpr int MAX_PATCHES = 16;
 constexpr int MAX_PUSHES = 32;
+constexpr int MAX_FAULTS = 32;
 constexpr int MAX_EVENTS = 2 + MAX_PATCHES;  // events of one (mode, patch)
 // Event names (hopopt/sim/compiled_loop.py EVENT_NAMES): fixed ones, then per patch.
 constexpr int EV_TOUCHDOWN = 0, EV_LIFTOFF = 1, EV_SLIP = 2, EV_STICK = 3, EV_ZENO = 4, EV_PATCH0 = 5;
@@ -110,6 +111,12 @@ typedef struct cl_config {
   // pushes (DisturbanceModel.pushes: sorted by start): start, end (s), force (N, W), point (m, B)
   int64_t n_pushes;
   double push_start[MAX_PUSHES], push_end[MAX_PUSHES], push_force[3 * MAX_PUSHES], push_point[3 * MAX_PUSHES];
+  // faults (FaultModel): stuck rotors (start, end (inf: none), rotor 1-3), latency spikes (start, end, delay s)
+  int64_t n_rotor_faults;
+  double rotor_start[MAX_FAULTS], rotor_end[MAX_FAULTS];
+  int64_t rotor_index[MAX_FAULTS];
+  int64_t n_latency_spikes;
+  double spike_start[MAX_FAULTS], spike_end[MAX_FAULTS], spike_delay[MAX_FAULTS];
   // fall detector
   double body_points[21];
   double fall_angle;
@@ -1062,6 +1069,19 @@ class Loop {
     return true;
   }
 
+  // FaultModel.plant_input: a stuck rotor's thrust command is 0 at the plant input (false: none stuck at t).
+  double u_stuck[NU];
+  bool stuck_rotors(double t, const double* u, double* out) {
+    bool any = false;
+    for (int j = 0; j < c.n_rotor_faults; ++j) {
+      if (!(c.rotor_start[j] <= t && t < c.rotor_end[j])) continue;
+      if (!any) std::memcpy(out, u, NU * sizeof(double));
+      any = true;
+      out[2 + c.rotor_index[j]] = 0.0;
+    }
+    return any;
+  }
+
   // ---------------------------------------------------------------- one tick (loop.py simulate, the body of `for k in range(n_ticks)`)
   void tick(int64_t row) {
     const cl_block_t& B = *blk;
@@ -1102,6 +1122,16 @@ class Loop {
     // ComputeClock.tick_latency (modeled) and LatencyModel.sample
     double compute_latency = c.tick_lognormal ? c.tick_scale_s * std::exp(c.tick_sigma * B.noise_compute[r]) : c.tick_fixed_s;
     double link = c.latency_enabled ? std::fmin(c.latency_cap, std::exp(c.latency_mu + c.latency_sigma * B.noise_latency[r])) : 0.0;
+    if (c.n_latency_spikes) {  // FaultModel.link_delay: the largest active spike replaces the sampled delay
+      bool any = false;
+      double largest = 0.0;
+      for (int j = 0; j < c.n_latency_spikes; ++j)
+        if (c.spike_start[j] <= t && t < c.spike_end[j]) {
+          if (!any || c.spike_delay[j] > largest) largest = c.spike_delay[j];
+          any = true;
+        }
+      if (any) link = largest;
+    }
     double delay = link + compute_latency;
     bool late = delay >= period;
     double* act = B.act + 12 * row;
@@ -1160,10 +1190,13 @@ class Loop {
     auto tic_adv = std::chrono::steady_clock::now();
     double plant_before = st.prof_plant_s;
     // The input segments: push starts and ends inside the tick split it too (loop.py: breaks, cuts).
-    double cuts[3 + 2 * MAX_PUSHES];
+    double cuts[3 + 2 * MAX_PUSHES + 2 * MAX_FAULTS];
     int n_cuts = 0, n_breaks = 0;
     for (int j = 0; j < c.n_pushes; ++j)
       for (double sb : {c.push_start[j], c.push_end[j]})
+        if (t < sb && sb < t_next) cuts[n_cuts++] = sb, ++n_breaks;
+    for (int j = 0; j < c.n_rotor_faults; ++j)  // FaultModel.breakpoints: a stuck rotor's start and end
+      for (double sb : {c.rotor_start[j], c.rotor_end[j]})
         if (t < sb && sb < t_next) cuts[n_cuts++] = sb, ++n_breaks;
     if (n_breaks > 0) {
       cuts[n_cuts++] = t;
@@ -1180,6 +1213,7 @@ class Loop {
       double a = cuts[j], b = cuts[j + 1];
       const double* u = a < t_apply ? u_prev : u_new;
       if (c.n_pushes && push_inputs(0.5 * (a + b), u, u_push)) u = u_push;
+      if (c.n_rotor_faults && stuck_rotors(0.5 * (a + b), u, u_stuck)) u = u_stuck;
       advance(u, a, b, j == 0 ? aux_row : scratch);
     }
     if (c.profile) {

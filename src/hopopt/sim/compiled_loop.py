@@ -29,13 +29,15 @@ same order, and passed in: the values are those of the Python engine.
 Supported: the SRB plant, the onboard twin (`OnboardHFAController`, any
 build options), ideal or realistic sensing (any `SensingPreset`), modeled
 compute timing, rigid and compliant patches with height noise and patch
-events, wind, pushes (up to `MAX_PUSHES`, overlapping ones included), any
-integrator settings, log_every, stop_on_fall, propellers_enabled, progress,
+events, wind, pushes (up to `MAX_PUSHES`, overlapping ones included), the
+faults that act on the plant input and the link (`SUPPORTED_FAULTS`: stuck
+rotors, latency spikes with their late ticks), any integrator settings, log_every, stop_on_fall, propellers_enabled, progress,
 interrupts (whole blocks are handed over, so an interrupt stops at the end
 of the block running, at most 2048 ticks later). Refused before the run
 starts, with ValueError naming the feature (`check_supported`): the
 multibody plant, any other controller (a Python controller, a shadowed
-twin, a subclass with its own step), fault injection, plant options,
+twin, a subclass with its own step), the sensor faults (encoder freeze and
+dropout, IMU spike: they change the estimator's path), plant options,
 wallclock timing, more than `MAX_PATCHES` patches, `HOPOPT_NO_JIT`.
 
 Equality with the Python engine: the plant's Functions and `hfa_step` are
@@ -81,6 +83,8 @@ _FLAGS = ("-std=c++17", "-O2", "-ffp-contract=off", "-fPIC", "-shared", "-fvisib
 
 MAX_PATCHES = 16  # compiled_loop.cpp MAX_PATCHES
 MAX_PUSHES = 32  # compiled_loop.cpp MAX_PUSHES
+MAX_FAULTS = 32  # compiled_loop.cpp MAX_FAULTS (per kind)
+SUPPORTED_FAULTS = ("rotor_stuck", "latency_spike")
 _MAX_EVENTS = 2 + MAX_PATCHES
 _N_MODES = 5
 _EV_D, _EV_I = 12, 8 + _MAX_EVENTS
@@ -119,7 +123,9 @@ class CompiledLoopConfig(ctypes.Structure):
         ("tick_lognormal", _I), ("tick_fixed_s", _D), ("tick_scale_s", _D), ("tick_sigma", _D),
         ("has_wind", _I), ("has_gusts", _I), ("wind_mean", _D * 3), ("gust_a", _D), ("gust_b", _D), ("drag_coefficient", _D),
         ("n_pushes", _I), ("push_start", _D * MAX_PUSHES), ("push_end", _D * MAX_PUSHES), ("push_force", _D * (3 * MAX_PUSHES)),
-        ("push_point", _D * (3 * MAX_PUSHES)),
+        ("push_point", _D * (3 * MAX_PUSHES)), ("n_rotor_faults", _I), ("rotor_start", _D * MAX_FAULTS),
+        ("rotor_end", _D * MAX_FAULTS), ("rotor_index", _I * MAX_FAULTS), ("n_latency_spikes", _I), ("spike_start", _D * MAX_FAULTS),
+        ("spike_end", _D * MAX_FAULTS), ("spike_delay", _D * MAX_FAULTS),
         ("body_points", _D * 21), ("fall_angle", _D), ("h_des_hfa", _D), ("h_des_log", _D), ("profile", _I),
     ]  # fmt: skip
 
@@ -167,8 +173,16 @@ def check_supported(params, scenario, controller, plant: str, plant_options, tim
         )
     if plant_options:
         raise ValueError(f"engine='compiled' does not support plant options (got {sorted(plant_options)}); use engine='python'")
-    if scenario.faults:
-        raise ValueError("engine='compiled' does not support fault injection (the scenario has [[fault]] entries); use engine='python'")
+    unsupported = sorted({f.kind for f in scenario.faults} - set(SUPPORTED_FAULTS))
+    if unsupported:
+        raise ValueError(
+            f"engine='compiled' does not support the fault kinds {', '.join(unsupported)} (it runs "
+            f"{', '.join(SUPPORTED_FAULTS)}); use engine='python'"
+        )
+    for kind in SUPPORTED_FAULTS:
+        count = sum(f.kind == kind for f in scenario.faults)
+        if count > MAX_FAULTS:
+            raise ValueError(f"engine='compiled' supports at most {MAX_FAULTS} {kind} faults (got {count})")
     if len(scenario.disturbances(params).pushes) > MAX_PUSHES:
         raise ValueError(f"engine='compiled' supports at most {MAX_PUSHES} pushes (got {len(scenario.disturbances(params).pushes)})")
     if timing_model.mode != "modeled":
@@ -331,13 +345,14 @@ class CompiledLoop:
     controller: the `OnboardHFAController` (already reset); estimator,
     latency, clock, disturbances, actuators: the run's `Estimator` (after
     its reset and first measurement), `LatencyModel`, `ComputeClock`,
-    `DisturbanceModel`, `Actuators`; schedule: the scenario's command;
+    `DisturbanceModel`, `FaultModel` (stuck rotors and latency spikes only),
+    `Actuators`; schedule: the scenario's command;
     settings: `IntegratorSettings`; body_points (7, 3) m, B: the fall
     detector's trunk points; fall_angle (rad); n_ticks, period (s).
     """
 
-    def __init__(self, *, plant, state, controller, estimator, latency, clock, disturbances, actuators, schedule, settings,
-                 body_points, fall_angle, n_ticks, period, stop_on_fall, profile=False):  # fmt: skip
+    def __init__(self, *, plant, state, controller, estimator, latency, clock, disturbances, faults, actuators, schedule,
+                 settings, body_points, fall_angle, n_ticks, period, stop_on_fall, profile=False):  # fmt: skip
         from hopopt.sim.plant import SLIP_REGULARIZATION, HybridState
 
         self.lib = load_library()
@@ -434,6 +449,18 @@ class CompiledLoop:
             cfg.push_start[j], cfg.push_end[j] = push.start, push.end
             cfg.push_force[3 * j : 3 * j + 3] = np.asarray(push.force, float).tolist()
             cfg.push_point[3 * j : 3 * j + 3] = np.asarray(push.point, float).tolist()
+        # Faults (FaultModel, in its order: sorted by start); an open end is +inf (active to the end of the run).
+        from hopopt.sim.faults import LatencySpike, RotorStuck
+
+        rotor = [f for f in faults.faults if isinstance(f, RotorStuck)]
+        spikes = [f for f in faults.faults if isinstance(f, LatencySpike)]
+        if len(rotor) + len(spikes) != len(faults.faults):
+            raise LoopUnavailable("the compiled loop runs stuck rotors and latency spikes only (check_supported first)")
+        cfg.n_rotor_faults, cfg.n_latency_spikes = len(rotor), len(spikes)
+        for j, f in enumerate(rotor):
+            cfg.rotor_start[j], cfg.rotor_end[j], cfg.rotor_index[j] = f.start, math.inf if f.end is None else f.end, f.rotor
+        for j, f in enumerate(spikes):
+            cfg.spike_start[j], cfg.spike_end[j], cfg.spike_delay[j] = f.start, math.inf if f.end is None else f.end, f.delay
         cfg.body_points[:] = np.asarray(body_points, float).ravel().tolist()
         cfg.fall_angle = fall_angle
         cfg.h_des_hfa = 0.0 if schedule.h_des is None else float(schedule.h_des)  # OnboardHFAController: None crosses as 0

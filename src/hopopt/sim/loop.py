@@ -254,7 +254,7 @@ def simulate(
     onboard HFA twin, `OnboardHFAController`) and returns the same
     `SimResult`, the Python engine's run bit for bit where numpy's BLAS can
     be called from C++; what it does not support (the multibody plant,
-    another controller, fault injection, plant options, wallclock timing)
+    another controller, sensor faults, plant options, wallclock timing)
     is refused with ValueError before the run starts. `meta["engine"]` says
     which ran.
     """
@@ -351,7 +351,7 @@ def simulate(
 
         compiled_run = CompiledLoop(
             plant=the_plant, state=state, controller=controller, estimator=estimator, latency=latency, clock=clock,
-            disturbances=disturbances, actuators=actuators, schedule=schedule,
+            disturbances=disturbances, faults=faults, actuators=actuators, schedule=schedule,
             settings=integrator.settings, body_points=fall_detector.body_points, fall_angle=FALL_ANGLE, n_ticks=n_ticks,
             period=period, stop_on_fall=stop_on_fall, profile=bool(os.environ.get("HOPOPT_PROFILE_LOOP")),
         )  # fmt: skip
