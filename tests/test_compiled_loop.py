@@ -99,11 +99,15 @@ def _numpy_exact() -> bool:
     return numpy_blas() is not None
 
 
-@pytest.mark.parametrize("scenario", ["indoor", "outdoor", "push", "fault_rotor_stuck", "fault_latency_spike"])
+FAULTS = ["fault_rotor_stuck", "fault_latency_spike", "fault_encoder_freeze", "fault_encoder_dropout", "fault_imu_spike"]
+
+
+@pytest.mark.filterwarnings("ignore:OnboardHFAController")
+@pytest.mark.parametrize("scenario", ["indoor", "outdoor", "push", *FAULTS])
 def test_whole_scenario_is_the_same_run(params, scenario):
     # With numpy's own BLAS / LAPACK in the ported resets, every operation is the Python engine's: the whole
     # scenario (9.4 s indoor with its Zeno events, 13 s outdoor across grass and wood, the pushes, a rotor stuck
-    # until the fall, a latency spike with late ticks) is the same run, bit for bit.
+    # until the fall, a latency spike with late ticks, frozen and missing encoders, an IMU spike) is the same run.
     if not _numpy_exact():
         pytest.skip("numpy's BLAS is not one the compiled loop can call: the engines agree to rounding only")
     if scenario.startswith("fault_"):
@@ -130,6 +134,20 @@ def test_seeds_agree_on_hops_and_survival(params, scenario):
             _assert_same_run(a, b, tol=0.0)
         else:
             assert abs(len(hop_touchdowns(a.log)) - len(hop_touchdowns(b.log))) <= 1, seed
+
+
+@pytest.mark.filterwarnings("ignore:OnboardHFAController")
+@pytest.mark.parametrize("scenario", ["fault_encoder_freeze", "fault_encoder_dropout", "fault_imu_spike"])
+def test_sensor_faults_with_ideal_sensing(params, scenario):
+    # The ideal preset's fault path (held and missing readings, the IMU spike's rotation exp(e) on the true attitude).
+    a = _run(params, SCENARIOS / f"{scenario}.toml", "python", duration=3.0, sensing="ideal")
+    b = _run(params, SCENARIOS / f"{scenario}.toml", "compiled", duration=3.0, sensing="ideal")
+    _assert_same_run(a, b, tol=0.0 if _numpy_exact() else 1e-9)
+
+
+def test_fault_warning_is_the_twins(params):
+    with pytest.warns(RuntimeWarning, match="non-finite state estimate at t=2.0"):
+        _run(params, SCENARIOS / "fault_encoder_dropout.toml", "compiled", duration=2.1)
 
 
 def test_overlapping_pushes_on_a_rigid_floor(params):
@@ -189,9 +207,6 @@ def test_refusals_name_the_feature(params):
         simulate(params, "indoor", twin, plant="multibody", engine="compiled", progress=False, duration=0.01)
     with pytest.raises(ValueError, match="onboard HFA twin"):
         simulate(params, "indoor", ControllerOff(), engine="compiled", progress=False, duration=0.01)
-    for kind in ("encoder_dropout", "encoder_freeze", "imu_spike"):
-        with pytest.raises(ValueError, match=f"fault kinds {kind}"):
-            simulate(params, SCENARIOS / f"fault_{kind}.toml", twin, engine="compiled", progress=False, duration=0.01)
     with pytest.raises(ValueError, match="plant options"):
         simulate(params, "indoor", twin, engine="compiled", plant_options={"step_scale": 0.5}, progress=False, duration=0.01)
     with pytest.raises(ValueError, match="modeled compute timing"):

@@ -294,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="compute latencies: modeled (seeded, the default) or wallclock (measured on this machine)")
     p_run.add_argument("--engine", default="python", choices=("python", "compiled"),
                        help="python (default): ticks in the Python loop; compiled: whole ticks in C++, the SRB plant with "
-                            "--controller hfa-onboard only (sensor-fault scenarios and --timing wallclock are refused)")
+                            "--controller hfa-onboard only (--timing wallclock is refused)")
     p_run.add_argument("--config", default=None, metavar="FILE", help="parameter TOML file (default: the packaged pro_omega2.toml)")
     p_run.add_argument("--animate", action="store_true", help="also write OUT/replay.html (see `hopopt animate`)")
     p_run.set_defaults(func=_run)

@@ -30,14 +30,14 @@ Supported: the SRB plant, the onboard twin (`OnboardHFAController`, any
 build options), ideal or realistic sensing (any `SensingPreset`), modeled
 compute timing, rigid and compliant patches with height noise and patch
 events, wind, pushes (up to `MAX_PUSHES`, overlapping ones included), the
-faults that act on the plant input and the link (`SUPPORTED_FAULTS`: stuck
-rotors, latency spikes with their late ticks), any integrator settings, log_every, stop_on_fall, propellers_enabled, progress,
+faults (`SUPPORTED_FAULTS`: every kind of `hopopt.sim.faults`: stuck rotors,
+encoder freezes and dropouts, IMU spikes, latency spikes with their late
+ticks), any integrator settings, log_every, stop_on_fall, propellers_enabled, progress,
 interrupts (whole blocks are handed over, so an interrupt stops at the end
 of the block running, at most 2048 ticks later). Refused before the run
 starts, with ValueError naming the feature (`check_supported`): the
 multibody plant, any other controller (a Python controller, a shadowed
-twin, a subclass with its own step), the sensor faults (encoder freeze and
-dropout, IMU spike: they change the estimator's path), plant options,
+twin, a subclass with its own step), plant options,
 wallclock timing, more than `MAX_PATCHES` patches, `HOPOPT_NO_JIT`.
 
 Equality with the Python engine: the plant's Functions and `hfa_step` are
@@ -84,7 +84,7 @@ _FLAGS = ("-std=c++17", "-O2", "-ffp-contract=off", "-fPIC", "-shared", "-fvisib
 MAX_PATCHES = 16  # compiled_loop.cpp MAX_PATCHES
 MAX_PUSHES = 32  # compiled_loop.cpp MAX_PUSHES
 MAX_FAULTS = 32  # compiled_loop.cpp MAX_FAULTS (per kind)
-SUPPORTED_FAULTS = ("rotor_stuck", "latency_spike")
+SUPPORTED_FAULTS = ("rotor_stuck", "encoder_freeze", "encoder_dropout", "imu_spike", "latency_spike")
 _MAX_EVENTS = 2 + MAX_PATCHES
 _N_MODES = 5
 _EV_D, _EV_I = 12, 8 + _MAX_EVENTS
@@ -125,7 +125,10 @@ class CompiledLoopConfig(ctypes.Structure):
         ("n_pushes", _I), ("push_start", _D * MAX_PUSHES), ("push_end", _D * MAX_PUSHES), ("push_force", _D * (3 * MAX_PUSHES)),
         ("push_point", _D * (3 * MAX_PUSHES)), ("n_rotor_faults", _I), ("rotor_start", _D * MAX_FAULTS),
         ("rotor_end", _D * MAX_FAULTS), ("rotor_index", _I * MAX_FAULTS), ("n_latency_spikes", _I), ("spike_start", _D * MAX_FAULTS),
-        ("spike_end", _D * MAX_FAULTS), ("spike_delay", _D * MAX_FAULTS),
+        ("spike_end", _D * MAX_FAULTS), ("spike_delay", _D * MAX_FAULTS), ("n_encoder_faults", _I),
+        ("encoder_start", _D * MAX_FAULTS), ("encoder_end", _D * MAX_FAULTS), ("encoder_dropout", _I * MAX_FAULTS),
+        ("encoder_joints", _I * MAX_FAULTS), ("n_imu_faults", _I), ("imu_start", _D * MAX_FAULTS), ("imu_end", _D * MAX_FAULTS),
+        ("imu_omega", _D * (3 * MAX_FAULTS)), ("imu_attitude", _D * (3 * MAX_FAULTS)),
         ("body_points", _D * 21), ("fall_angle", _D), ("h_des_hfa", _D), ("h_des_log", _D), ("profile", _I),
     ]  # fmt: skip
 
@@ -240,6 +243,8 @@ def load_library() -> ctypes.CDLL:
     lib.cl_destroy.argtypes = [_P]
     lib.cl_set_state.restype = ctypes.c_int
     lib.cl_set_state.argtypes = [_P, _P, _I, _P, _P]
+    lib.cl_set_encoder_memory.restype = None
+    lib.cl_set_encoder_memory.argtypes = [_P, _I, _P, _P]
     for name in ("cl_start", "cl_run"):
         getattr(lib, name).restype = ctypes.c_int
         getattr(lib, name).argtypes = [_P, ctypes.POINTER(CompiledLoopBlock), ctypes.POINTER(CompiledLoopStatus)]
@@ -450,17 +455,26 @@ class CompiledLoop:
             cfg.push_force[3 * j : 3 * j + 3] = np.asarray(push.force, float).tolist()
             cfg.push_point[3 * j : 3 * j + 3] = np.asarray(push.point, float).tolist()
         # Faults (FaultModel, in its order: sorted by start); an open end is +inf (active to the end of the run).
-        from hopopt.sim.faults import LatencySpike, RotorStuck
+        from hopopt.sim.faults import EncoderDropout, EncoderFreeze, ImuSpike, LatencySpike, RotorStuck
 
-        rotor = [f for f in faults.faults if isinstance(f, RotorStuck)]
-        spikes = [f for f in faults.faults if isinstance(f, LatencySpike)]
-        if len(rotor) + len(spikes) != len(faults.faults):
-            raise LoopUnavailable("the compiled loop runs stuck rotors and latency spikes only (check_supported first)")
-        cfg.n_rotor_faults, cfg.n_latency_spikes = len(rotor), len(spikes)
-        for j, f in enumerate(rotor):
-            cfg.rotor_start[j], cfg.rotor_end[j], cfg.rotor_index[j] = f.start, math.inf if f.end is None else f.end, f.rotor
-        for j, f in enumerate(spikes):
-            cfg.spike_start[j], cfg.spike_end[j], cfg.spike_delay[j] = f.start, math.inf if f.end is None else f.end, f.delay
+        end = lambda f: math.inf if f.end is None else f.end  # noqa: E731
+        for j, f in enumerate(f for f in faults.faults if isinstance(f, RotorStuck)):
+            cfg.rotor_start[j], cfg.rotor_end[j], cfg.rotor_index[j] = f.start, end(f), f.rotor
+            cfg.n_rotor_faults = j + 1
+        for j, f in enumerate(f for f in faults.faults if isinstance(f, LatencySpike)):
+            cfg.spike_start[j], cfg.spike_end[j], cfg.spike_delay[j] = f.start, end(f), f.delay
+            cfg.n_latency_spikes = j + 1
+        if faults.sensors:  # Estimator(..., faults) measures through _measure_faulty only then
+            for j, f in enumerate(f for f in faults.faults if isinstance(f, (EncoderFreeze, EncoderDropout))):
+                cfg.encoder_start[j], cfg.encoder_end[j] = f.start, end(f)
+                cfg.encoder_dropout[j] = int(isinstance(f, EncoderDropout))
+                cfg.encoder_joints[j] = sum(1 << (joint - 1) for joint in f.joints)
+                cfg.n_encoder_faults = j + 1
+            for j, f in enumerate(f for f in faults.faults if isinstance(f, ImuSpike)):
+                cfg.imu_start[j], cfg.imu_end[j] = f.start, end(f)
+                cfg.imu_omega[3 * j : 3 * j + 3] = [float(w) for w in f.omega]
+                cfg.imu_attitude[3 * j : 3 * j + 3] = [float(a) for a in f.attitude]
+                cfg.n_imu_faults = j + 1
         cfg.body_points[:] = np.asarray(body_points, float).ravel().tolist()
         cfg.fall_angle = fall_angle
         cfg.h_des_hfa = 0.0 if schedule.h_des is None else float(schedule.h_des)  # OnboardHFAController: None crosses as 0
@@ -474,6 +488,11 @@ class CompiledLoop:
         est = np.array([float(book["stance"]), book["anchor_t"], book["t_last"], *book["anchor_p"], *book["anchor_v"], *book["p"]])
         gust = np.concatenate([np.asarray(disturbances.gust, float), np.asarray(disturbances.wind_velocity, float)])
         self.lib.cl_set_state(handle, state.x.ctypes.data, int(state.patch), est.ctypes.data, gust.ctypes.data)
+        last_q, last_qd = book["last_q_meas"], book["last_qd_meas"]
+        have = last_q is not None
+        q_mem = np.array(last_q if have else np.zeros(3), dtype=float)
+        qd_mem = np.array(last_qd if have else np.zeros(3), dtype=float)
+        self.lib.cl_set_encoder_memory(handle, int(have), q_mem.ctypes.data, qd_mem.ctypes.data)
         self.status = CompiledLoopStatus()
         self.block = CompiledLoopBlock()
         self._ev_t = np.zeros(EVENT_CAPACITY)

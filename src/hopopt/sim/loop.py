@@ -254,7 +254,7 @@ def simulate(
     onboard HFA twin, `OnboardHFAController`) and returns the same
     `SimResult`, the Python engine's run bit for bit where numpy's BLAS can
     be called from C++; what it does not support (the multibody plant,
-    another controller, sensor faults, plant options, wallclock timing)
+    another controller, plant options, wallclock timing)
     is refused with ValueError before the run starts. `meta["engine"]` says
     which ran.
     """

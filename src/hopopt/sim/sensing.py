@@ -220,12 +220,16 @@ class Estimator:
         stance (bool); anchor_t, t_last (s); anchor_p, anchor_v, p (3,) W (m, m/s):
         the last stance estimate the flight prediction starts from and the
         last position estimate; attitude_bias (3,) rad and gyro_bias (3,)
-        rad/s, the run's constant sensor biases (B).
+        rad/s, the run's constant sensor biases (B); last_q_meas,
+        last_qd_meas (3,) rad, rad/s or None: the encoder readings a freeze
+        holds (sensor faults only).
         """
         return {
             "stance": bool(self.stance), "anchor_t": float(self._anchor_t), "t_last": float(self._t_last),
             "anchor_p": list(self._anchor_p), "anchor_v": list(self._anchor_v), "p": np.array(self._p, dtype=float),
             "attitude_bias": self._attitude_bias.copy(), "gyro_bias": self._gyro_bias.copy(),
+            "last_q_meas": None if self._last_q_meas is None else self._last_q_meas.copy(),
+            "last_qd_meas": None if self._last_qd_meas is None else self._last_qd_meas.copy(),
         }  # fmt: skip
 
     def measure(self, t: float, p, v, R, omega, q, qd) -> StateEstimate:
