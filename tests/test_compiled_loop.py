@@ -103,7 +103,7 @@ FAULTS = ["fault_rotor_stuck", "fault_latency_spike", "fault_encoder_freeze", "f
 
 
 @pytest.mark.filterwarnings("ignore:OnboardHFAController")
-@pytest.mark.parametrize("scenario", ["indoor", "outdoor", "push", *FAULTS])
+@pytest.mark.parametrize("scenario", ["indoor", "outdoor", "push", "slope", *FAULTS])
 def test_whole_scenario_is_the_same_run(params, scenario):
     # With numpy's own BLAS / LAPACK in the ported resets, every operation is the Python engine's: the whole
     # scenario (9.4 s indoor with its Zeno events, 13 s outdoor across grass and wood, the pushes, a rotor stuck
@@ -148,6 +148,15 @@ def test_sensor_faults_with_ideal_sensing(params, scenario):
 def test_fault_warning_is_the_twins(params):
     with pytest.warns(RuntimeWarning, match="non-finite state estimate at t=2.0"):
         _run(params, SCENARIOS / "fault_encoder_dropout.toml", "compiled", duration=2.1)
+
+
+def test_plant_options_are_the_plants(params):
+    # step_scale, spin_friction and joint_spring live in the plant's Functions and sub-steps, which both engines use.
+    options = {"step_scale": 0.5, "spin_friction": False, "joint_spring": (0.5, np.zeros(3))}
+    a = _run(params, "outdoor", "python", duration=1.5, plant_options=options)
+    b = _run(params, "outdoor", "compiled", duration=1.5, plant_options=options)
+    _assert_same_run(a, b, tol=0.0 if _numpy_exact() else 1e-9)
+    assert b.meta["integrator"]["steps"] > _run(params, "outdoor", "compiled", duration=1.5).meta["integrator"]["steps"]
 
 
 def test_overlapping_pushes_on_a_rigid_floor(params):
@@ -207,8 +216,6 @@ def test_refusals_name_the_feature(params):
         simulate(params, "indoor", twin, plant="multibody", engine="compiled", progress=False, duration=0.01)
     with pytest.raises(ValueError, match="onboard HFA twin"):
         simulate(params, "indoor", ControllerOff(), engine="compiled", progress=False, duration=0.01)
-    with pytest.raises(ValueError, match="plant options"):
-        simulate(params, "indoor", twin, engine="compiled", plant_options={"step_scale": 0.5}, progress=False, duration=0.01)
     with pytest.raises(ValueError, match="modeled compute timing"):
         simulate(params, "indoor", twin, engine="compiled", timing="wallclock", progress=False, duration=0.01)
     with pytest.raises(ValueError, match="engine must be"):

@@ -32,12 +32,14 @@ compute timing, rigid and compliant patches with height noise and patch
 events, wind, pushes (up to `MAX_PUSHES`, overlapping ones included), the
 faults (`SUPPORTED_FAULTS`: every kind of `hopopt.sim.faults`: stuck rotors,
 encoder freezes and dropouts, IMU spikes, latency spikes with their late
-ticks), any integrator settings, log_every, stop_on_fall, propellers_enabled, progress,
+ticks), the SRB plant's options (joint_spring, step_scale, spin_friction:
+they live in its Functions and sub-step lengths, read from the plant), any
+integrator settings, log_every, stop_on_fall, propellers_enabled, progress,
 interrupts (whole blocks are handed over, so an interrupt stops at the end
 of the block running, at most 2048 ticks later). Refused before the run
 starts, with ValueError naming the feature (`check_supported`): the
 multibody plant, any other controller (a Python controller, a shadowed
-twin, a subclass with its own step), plant options,
+twin, a subclass with its own step),
 wallclock timing, more than `MAX_PATCHES` patches, `HOPOPT_NO_JIT`.
 
 Equality with the Python engine: the plant's Functions and `hfa_step` are
@@ -174,8 +176,6 @@ def check_supported(params, scenario, controller, plant: str, plant_options, tim
             "engine='compiled' needs the onboard HFA twin (OnboardHFAController, `--controller hfa-onboard`) "
             f"in the loop (got {type(controller).__name__}): a Python controller cannot run inside the compiled loop"
         )
-    if plant_options:
-        raise ValueError(f"engine='compiled' does not support plant options (got {sorted(plant_options)}); use engine='python'")
     unsupported = sorted({f.kind for f in scenario.faults} - set(SUPPORTED_FAULTS))
     if unsupported:
         raise ValueError(
