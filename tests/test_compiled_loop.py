@@ -262,3 +262,19 @@ def test_interrupt_keeps_the_blocks_handed_over(params, monkeypatch):
     assert result.meta["interrupted"] and result.meta["ticks"] == LOG_BLOCK_TICKS == len(result.log)
     assert all(e.t <= LOG_BLOCK_TICKS * result.meta["duration_s"] / 2500 + 1e-12 for e in result.events)
     assert np.isfinite(result.log["p"]).all() and np.isfinite(result.log["diag_leg_length"]).all()
+
+
+def test_cli_engine_flag(tmp_path, capsys):
+    from hopopt.cli import main as cli_main
+    from hopopt.sim.log import RunLog
+
+    common = ["--controller", "hfa-onboard", "--duration", "0.6", "--no-progress", "--no-figures"]
+    assert cli_main(["run", "indoor", *common, "--out", str(tmp_path / "py")]) == 0
+    assert cli_main(["run", "indoor", *common, "--engine", "compiled", "--out", str(tmp_path / "c")]) == 0
+    a, b = RunLog.load(tmp_path / "py"), RunLog.load(tmp_path / "c")
+    assert (a.meta["engine"], b.meta["engine"]) == ("python", "compiled")
+    for name in a.reproducible_names:
+        np.testing.assert_allclose(b[name], a[name], rtol=0, atol=0 if _numpy_exact() else 1e-9, equal_nan=True, err_msg=name)
+    capsys.readouterr()
+    assert cli_main(["run", "indoor", "--engine", "compiled", "--duration", "0.1", "--no-progress", "--out", str(tmp_path / "x")]) == 1
+    assert "onboard HFA twin" in capsys.readouterr().err
