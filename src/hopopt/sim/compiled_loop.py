@@ -80,6 +80,7 @@ from hopopt.sim.log import EventRecord
 __all__ = ["check_supported", "CompiledLoop", "LoopUnavailable", "load_library", "MAX_PATCHES", "EVENT_FIXED"]
 
 SOURCE = Path(__file__).with_name("compiled_loop.cpp")
+HEADERS = (Path(__file__).with_name("numpy_linalg.hpp"),)  # included by SOURCE
 RUNTIME = Path(__file__).resolve().parent.parent / "codegen" / "runtime"  # hfa_runtime.hpp: the twin's C structs
 _FLAGS = ("-std=c++17", "-O2", "-ffp-contract=off", "-fPIC", "-shared", "-fvisibility=hidden")
 
@@ -220,7 +221,8 @@ def load_library() -> ctypes.CDLL:
     cxx = _compiler()
     header = RUNTIME / "hfa_runtime.hpp"
     command = lambda src, out: [cxx, *_FLAGS, f"-I{RUNTIME}", str(src), "-o", str(out)]  # noqa: E731
-    key_text = "\n".join([SOURCE.read_text(), header.read_text(), " ".join(command("src", "out")), _compiler_id(cxx)])
+    key_text = "\n".join([SOURCE.read_text(), *(h.read_text() for h in (*HEADERS, header)), " ".join(command("src", "out")),
+                          _compiler_id(cxx)])  # fmt: skip
     library = cache_dir() / f"compiled_loop_{hashlib.sha256(key_text.encode()).hexdigest()[:20]}.so"
     if not library.is_file():
         print(f"compiling the compiled sim loop (first use, a few seconds, cached in {library.parent}) ...", file=sys.stderr, flush=True)
