@@ -278,3 +278,15 @@ def test_cli_engine_flag(tmp_path, capsys):
     capsys.readouterr()
     assert cli_main(["run", "indoor", "--engine", "compiled", "--duration", "0.1", "--no-progress", "--out", str(tmp_path / "x")]) == 1
     assert "onboard HFA twin" in capsys.readouterr().err
+
+
+def test_event_buffer_hand_over_mid_block(params, monkeypatch):
+    # A small event buffer makes every call stop early, mid-block, and hand its events over: the same run.
+    import hopopt.sim.compiled_loop as compiled_loop
+
+    monkeypatch.setattr(compiled_loop, "EVENT_CAPACITY", 24)
+    monkeypatch.setattr(compiled_loop, "EVENT_RESERVE", 12)
+    a = _run(params, "outdoor", "python", duration=5.0)
+    b = _run(params, "outdoor", "compiled", duration=5.0)
+    assert len(b.events) > 24
+    _assert_same_run(a, b, tol=0.0 if _numpy_exact() else 1e-9)
