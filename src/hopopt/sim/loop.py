@@ -254,9 +254,8 @@ def simulate(
     onboard HFA twin, `OnboardHFAController`) and returns the same
     `SimResult`, the Python engine's run bit for bit where numpy's BLAS can
     be called from C++; what it does not support (the multibody plant,
-    another controller, plant options, wallclock timing)
-    is refused with ValueError before the run starts. `meta["engine"]` says
-    which ran.
+    another controller, wallclock timing) is refused with ValueError before
+    the run starts. `meta["engine"]` says which ran.
     """
     if not isinstance(params, Params):
         raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
