@@ -414,8 +414,9 @@ class CompiledLoop:
                 cfg.n_events[slot] = len(events)
                 for e, ev in enumerate(events):
                     k = slot * _MAX_EVENTS + e
-                    if ev.direction != "falling":
-                        raise LoopUnavailable(f"event {ev.name}: only falling guards are ported")
+                    if ev.direction != "falling" or ev.name not in name_id:
+                        raise LoopUnavailable(f"event {ev.name} ({ev.direction}): the compiled loop ports falling guards of "
+                                              f"{', '.join(EVENT_FIXED[:4])} and the patch boundaries only")  # fmt: skip
                     cfg.event_name[k], cfg.event_index[k] = name_id[ev.name], ev.index
                     cfg.event_tol[k], cfg.event_arm_tol[k] = ev.tol, ev.arm_tol
         cfg.slip_regularization = SLIP_REGULARIZATION
