@@ -290,3 +290,18 @@ def test_event_buffer_hand_over_mid_block(params, monkeypatch):
     b = _run(params, "outdoor", "compiled", duration=5.0)
     assert len(b.events) > 24
     _assert_same_run(a, b, tol=0.0 if _numpy_exact() else 1e-9)
+
+
+@pytest.mark.parametrize("scenario", ["indoor", "outdoor"])
+def test_without_numpy_blas_the_runs_agree_to_rounding(params, scenario, monkeypatch):
+    # Another BLAS build: the ported resets use their own loops. The first second still agrees within 1e-9
+    # (the scenario's seed; other seeds can part earlier, at an impact whose event bracket the rounding moves).
+    import hopopt.sim.compiled_loop as compiled_loop
+
+    monkeypatch.setitem(compiled_loop._loaded, "blas", None)
+    a = _run(params, scenario, "python", duration=1.0)
+    b = _run(params, scenario, "compiled", duration=1.0)
+    _assert_same_run(a, b, tol=1e-9)
+    a = _run(params, scenario, "python", duration=3.0, seed=3)
+    b = _run(params, scenario, "compiled", duration=3.0, seed=3)
+    assert a.fell == b.fell and abs(len(hop_touchdowns(a.log)) - len(hop_touchdowns(b.log))) <= 1
