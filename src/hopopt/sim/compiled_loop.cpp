@@ -222,6 +222,11 @@ struct Casadi {
   }
 };
 
+// Python's min(a, b) / max(a, b) of floats: the first unless the second is strictly smaller / larger (signed zeros
+// and NaNs as in Python, unlike fmin / fmax).
+double py_min(double a, double b) { return b < a ? b : a; }
+double py_max(double a, double b) { return b > a ? b : a; }
+
 struct Frame {
   bool valid = false;
   double anchor[3], normal[3], t1[3], t2[3];
@@ -345,9 +350,9 @@ class Loop {
   double inside_margin(int j, double px, double py) const {
     const double* r = c.patch_rect + 4 * j;
     double m = px - r[0];
-    m = std::fmin(m, r[1] - px);
-    m = std::fmin(m, py - r[2]);
-    return std::fmin(m, r[3] - py);
+    m = py_min(m, r[1] - px);
+    m = py_min(m, py - r[2]);
+    return py_min(m, r[3] - py);
   }
   // ContactFrame.at
   static void frame_at(const double* point, const double* normal_in, int patch_index_, Frame& f) {
@@ -796,7 +801,7 @@ class Loop {
       double s = fb != fa ? (a * fb - b * fa) / (fb - fa) : 0.5 * (a + b);
       if (!(a < s && s < b)) s = 0.5 * (a + b);
       if (have_previous && std::fabs(s - previous) < 0.5 * tol) {
-        s = side == 1 ? std::fmin(s + 0.5 * tol, 0.5 * (s + b)) : std::fmax(s - 0.5 * tol, 0.5 * (a + s));
+        s = side == 1 ? py_min(s + 0.5 * tol, 0.5 * (s + b)) : py_max(s - 0.5 * tol, 0.5 * (a + s));
       }
       previous = s;
       have_previous = true;
@@ -1031,7 +1036,7 @@ class Loop {
     double r20 = R[6], r21 = R[7], r22 = R[8];
     double px = x[0], py = x[1], pz = x[2];
     double roll = std::atan2(r21, r22);
-    double pitch = std::asin(std::fmax(-1.0, std::fmin(1.0, -r20)));
+    double pitch = std::asin(py_max(-1.0, py_min(1.0, -r20)));
     if (std::fabs(roll) > c.fall_angle || std::fabs(pitch) > c.fall_angle) {
       st.fall_code = 1;
       st.fall_roll = roll;
@@ -1042,16 +1047,18 @@ class Loop {
       ground_x = px, ground_y = py;
       ground = height(px, py, patch_index(px, py));
     }
-    double lowest = INFINITY;
+    double lowest = 0.0;  // min(r20 b0 + r21 b1 + r22 b2 for b in points): the first point's, then each smaller one
     for (int j = 0; j < 7; ++j) {
       const double* b = c.body_points + 3 * j;
-      lowest = std::fmin(lowest, r20 * b[0] + r21 * b[1] + r22 * b[2]);
+      double h = r20 * b[0] + r21 * b[1] + r22 * b[2];
+      lowest = j == 0 ? h : py_min(lowest, h);
     }
     if (pz + lowest - ground > 0.3) return false;
+    double arms[21];
+    np_gemm(c.body_points, R, true, 7, 3, 3, arms);  // body_points @ R.T
     for (int j = 0; j < 7; ++j) {
-      const double* b = c.body_points + 3 * j;
       double pt[3];
-      for (int i = 0; i < 3; ++i) pt[i] = x[i] + (b[0] * R[3 * i] + b[1] * R[3 * i + 1] + b[2] * R[3 * i + 2]);
+      for (int i = 0; i < 3; ++i) pt[i] = x[i] + arms[3 * j + i];
       if (pt[2] <= height(pt[0], pt[1], patch_index(pt[0], pt[1]))) {
         st.fall_code = 2;
         st.fall_point = j;
@@ -1145,7 +1152,7 @@ class Loop {
     if (rc == HFA_FAULT && st.first_fault_tick < 0) st.first_fault_tick = k, st.first_fault_code = out->fault_code;
     // ComputeClock.tick_latency (modeled) and LatencyModel.sample
     double compute_latency = c.tick_lognormal ? c.tick_scale_s * std::exp(c.tick_sigma * B.noise_compute[r]) : c.tick_fixed_s;
-    double link = c.latency_enabled ? std::fmin(c.latency_cap, std::exp(c.latency_mu + c.latency_sigma * B.noise_latency[r])) : 0.0;
+    double link = c.latency_enabled ? py_min(c.latency_cap, std::exp(c.latency_mu + c.latency_sigma * B.noise_latency[r])) : 0.0;
     if (c.n_latency_spikes) {  // FaultModel.link_delay: the largest active spike replaces the sampled delay
       bool any = false;
       double largest = 0.0;
@@ -1162,18 +1169,17 @@ class Loop {
     if (late) {
       st.late_ticks += 1;
     } else {  // Actuators.apply
-      double total_in = 0.0;
-      for (int i = 0; i < 3; ++i) total_in += out->tau_m[i];
-      for (int i = 0; i < 3; ++i) total_in += out->thrusts[i];
-      if (!std::isfinite(total_in)) {
+      double sum_tau = 0.0, sum_thrust = 0.0;  // sum(tau_list) + sum(thrust_list)
+      for (int i = 0; i < 3; ++i) sum_tau += out->tau_m[i], sum_thrust += out->thrusts[i];
+      if (!std::isfinite(sum_tau + sum_thrust)) {
         st.error = 2;
         for (int i = 0; i < 3; ++i) st.bad_actuation[i] = out->tau_m[i], st.bad_actuation[3 + i] = out->thrusts[i];
         return;
       }
-      for (int i = 0; i < 3; ++i) applied_tau[i] = std::fmin(c.tau_max, std::fmax(-c.tau_max, out->tau_m[i]));
+      for (int i = 0; i < 3; ++i) applied_tau[i] = py_min(c.tau_max, py_max(-c.tau_max, out->tau_m[i]));
       if (c.propellers_enabled) {
         double total = 0.0;
-        for (int i = 0; i < 3; ++i) applied_thrust[i] = std::fmin(c.t_max, std::fmax(0.0, out->thrusts[i])), total += applied_thrust[i];
+        for (int i = 0; i < 3; ++i) applied_thrust[i] = py_min(c.t_max, py_max(0.0, out->thrusts[i])), total += applied_thrust[i];
         if (total > c.T_max)
           for (int i = 0; i < 3; ++i) applied_thrust[i] = applied_thrust[i] * (c.T_max / total);
       } else {
