@@ -293,11 +293,7 @@ class Loop {
       if (!step_fn[m].init(c.step_fn[m], c.step_work[m])) return false;
     if (!kin.init(c.kin_fn, c.kin_work)) return false;
     if (c.kinematic_estimator && !meas.init(c.meas_fn, c.meas_work)) return false;
-    g_ddot = reinterpret_cast<DdotFn>(c.blas_ddot);
-    g_dgemv = reinterpret_cast<DgemvFn>(c.blas_dgemv);
-    g_dgemm = reinterpret_cast<DgemmFn>(c.blas_dgemm);
-    g_dgesv = reinterpret_cast<DgesvFn>(c.lapack_dgesv);
-    if (!g_ddot || !g_dgemv || !g_dgemm || !g_dgesv) g_ddot = nullptr, g_dgemv = nullptr, g_dgemm = nullptr, g_dgesv = nullptr;
+    set_numpy_blas(c.blas_ddot, c.blas_dgemv, c.blas_dgemm, c.lapack_dgesv);
     hfa = reinterpret_cast<HfaStep>(c.hfa_step);
     hfa_ws = reinterpret_cast<hfa_workspace_t*>(c.hfa_workspace);
     if (!hfa || !hfa_ws) return false;
@@ -655,14 +651,14 @@ class Loop {
     key_patch = patch;
   }
 
+  double overflow_d[EV_D];
+  int64_t overflow_i[EV_I];
   int64_t* record(double t, int name, int mode_from, int mode_to, double** d) {
     int64_t k = st.n_events;
-    if (k >= blk->ev_capacity) {
+    if (k >= blk->ev_capacity) {  // the call stops with the error; the record goes to a scratch slot
       st.error = 3;
-      static double scratch_d[EV_D];
-      static int64_t scratch_i[EV_I];
-      *d = scratch_d;
-      return scratch_i;
+      *d = overflow_d;
+      return overflow_i;
     }
     st.n_events = k + 1;
     blk->ev_t[k] = t;
@@ -1368,10 +1364,7 @@ CL_API int cl_run(void* handle, const cl_block_t* block, cl_status_t* status) {
 // Tests only (tests/test_compiled_loop.py): the ported contact.plastic_impact with numpy's BLAS / LAPACK (blas: ddot, dgemv,
 // dgemm, dgesv, or nulls). out (8): impulse (3), slip direction (3), sliding, painleve.
 CL_API void cl_test_plastic_impact(void* const* blas, const double* W, const double* u, const double* n, double mu, double* out) {
-  g_ddot = reinterpret_cast<DdotFn>(blas[0]);
-  g_dgemv = reinterpret_cast<DgemvFn>(blas[1]);
-  g_dgemm = reinterpret_cast<DgemmFn>(blas[2]);
-  g_dgesv = reinterpret_cast<DgesvFn>(blas[3]);
+  set_numpy_blas(blas[0], blas[1], blas[2], blas[3]);
   Loop* L = new Loop();
   bool painleve = false;
   double slip[3] = {0, 0, 0};

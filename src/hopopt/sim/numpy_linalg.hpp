@@ -10,6 +10,7 @@
 
 #pragma once
 
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <utility>
@@ -24,14 +25,24 @@ typedef void (*DgemmFn)(int order, int ta, int tb, int64_t m, int64_t n, int64_t
 typedef void (*DgesvFn)(const int64_t* n, const int64_t* nrhs, double* a, const int64_t* lda, int64_t* ipiv, double* b,
                         const int64_t* ldb, int64_t* info);
 constexpr int kRowMajor = 101, kColMajor = 102, kNoTrans = 111, kTrans = 112;
-DdotFn g_ddot = nullptr;
-DgemvFn g_dgemv = nullptr;
-DgemmFn g_dgemm = nullptr;
-DgesvFn g_dgesv = nullptr;
+// Atomic: loops of several threads (a threaded sweep) configure them concurrently, with the same values.
+std::atomic<DdotFn> g_ddot{nullptr};
+std::atomic<DgemvFn> g_dgemv{nullptr};
+std::atomic<DgemmFn> g_dgemm{nullptr};
+std::atomic<DgesvFn> g_dgesv{nullptr};
+
+// All four or none: numpy's BLAS is used only as a whole.
+void set_numpy_blas(void* ddot, void* dgemv, void* dgemm, void* dgesv) {
+  bool all = ddot && dgemv && dgemm && dgesv;
+  g_ddot.store(all ? reinterpret_cast<DdotFn>(ddot) : nullptr, std::memory_order_relaxed);
+  g_dgemv.store(all ? reinterpret_cast<DgemvFn>(dgemv) : nullptr, std::memory_order_relaxed);
+  g_dgemm.store(all ? reinterpret_cast<DgemmFn>(dgemm) : nullptr, std::memory_order_relaxed);
+  g_dgesv.store(all ? reinterpret_cast<DgesvFn>(dgesv) : nullptr, std::memory_order_relaxed);
+}
 
 // a @ b, 1-D (numpy DOUBLE_dot -> cblas_ddot)
 double np_dot(const double* a, const double* b, int n = 3) {
-  if (g_ddot) return g_ddot(n, a, 1, b, 1);
+  if (DdotFn f = g_ddot.load(std::memory_order_relaxed)) return f(n, a, 1, b, 1);
   double s = 0.0;
   for (int i = 0; i < n; ++i) s += a[i] * b[i];
   return s;
@@ -41,13 +52,13 @@ double dot3(const double* a, const double* b) { return np_dot(a, b, 3); }
 double norm3(const double* a) { return std::sqrt(np_dot(a, a, 3)); }
 // A @ x, A (m, n) C-contiguous: matmul's matrix_vector, gemv(ColMajor, Trans, n, m, A, lda n)
 void np_matvec(const double* A, int m, int n, const double* x, double* y) {
-  if (g_dgemv) return g_dgemv(kColMajor, kTrans, n, m, 1.0, A, n, x, 1, 0.0, y, 1);
+  if (DgemvFn f = g_dgemv.load(std::memory_order_relaxed)) return f(kColMajor, kTrans, n, m, 1.0, A, n, x, 1, 0.0, y, 1);
   for (int i = 0; i < m; ++i) y[i] = np_dot(A + n * i, x, n);
 }
 void matvec3(const double* M, const double* x, double* y) { np_matvec(M, 3, 3, x, y); }
 // x @ A, A (m, n) C-contiguous, n > 1: matmul's vector_matrix, gemv(RowMajor, Trans, m, n, A, lda n)
 void np_vecmat(const double* x, const double* A, int m, int n, double* y) {
-  if (g_dgemv) return g_dgemv(kRowMajor, kTrans, m, n, 1.0, A, n, x, 1, 0.0, y, 1);
+  if (DgemvFn f = g_dgemv.load(std::memory_order_relaxed)) return f(kRowMajor, kTrans, m, n, 1.0, A, n, x, 1, 0.0, y, 1);
   for (int j = 0; j < n; ++j) {
     double s = 0.0;
     for (int i = 0; i < m; ++i) s += x[i] * A[n * i + j];
@@ -58,7 +69,8 @@ void np_vecmat(const double* x, const double* A, int m, int n, double* y) {
 void np_transposed_matvec(const double* A, int m, int n, const double* x, double* y) { np_vecmat(x, A, m, n, y); }
 // C = A @ B (RowMajor, A (m, k) C-contiguous, B (k, n) C-contiguous or, trans_b, B given as (n, k) C-contiguous)
 void np_gemm(const double* A, const double* B, bool trans_b, int m, int n, int k, double* C) {
-  if (g_dgemm) return g_dgemm(kRowMajor, kNoTrans, trans_b ? kTrans : kNoTrans, m, n, k, 1.0, A, k, B, trans_b ? k : n, 0.0, C, n);
+  if (DgemmFn f = g_dgemm.load(std::memory_order_relaxed))
+    return f(kRowMajor, kNoTrans, trans_b ? kTrans : kNoTrans, m, n, k, 1.0, A, k, B, trans_b ? k : n, 0.0, C, n);
   for (int i = 0; i < m; ++i)
     for (int j = 0; j < n; ++j) {
       double s = 0.0;
@@ -73,9 +85,9 @@ void np_solve(const double* A_in, const double* b_in, double* x, int n) {
     b[i] = b_in[i];
     for (int j = 0; j < n; ++j) A[i + n * j] = A_in[n * i + j];  // column-major
   }
-  if (g_dgesv) {
+  if (DgesvFn f = g_dgesv.load(std::memory_order_relaxed)) {
     int64_t N = n, nrhs = 1, ipiv[3], info = 0;
-    g_dgesv(&N, &nrhs, A, &N, ipiv, b, &N, &info);
+    f(&N, &nrhs, A, &N, ipiv, b, &N, &info);
     for (int i = 0; i < n; ++i) x[i] = b[i];
     return;
   }
