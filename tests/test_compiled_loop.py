@@ -1,7 +1,6 @@
 """engine="compiled" (hopopt.sim.compiled_loop) against the Python engine: same events, states, log and metadata; refusals."""
 
 import math
-
 from pathlib import Path
 
 import numpy as np
@@ -14,9 +13,18 @@ from hopopt.sim import simulate
 from hopopt.sim.loop import ControllerOff
 from hopopt.sim.scenario import load_scenario
 
-pytest.importorskip("ctypes")
-
 SCENARIOS = Path(hopopt.__file__).parent / "configs" / "scenarios"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compiled_loop_library():
+    """The loop's library, built once; without a C++ compiler the module is skipped (the engine says why when used)."""
+    from hopopt.sim.compiled_loop import LoopUnavailable, load_library
+
+    try:
+        return load_library()
+    except LoopUnavailable as err:
+        pytest.skip(f"compiled loop unavailable: {err}")
 
 
 @pytest.fixture(scope="module")
