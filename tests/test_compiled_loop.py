@@ -1,6 +1,7 @@
 """engine="compiled" (hopopt.sim.compiled_loop) against the Python engine: same events, states, log and metadata; refusals."""
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,13 @@ from hopopt.sim.scenario import load_scenario
 SCENARIOS = Path(hopopt.__file__).parent / "configs" / "scenarios"
 
 
+def _skip_unless_ci(reason: str) -> None:
+    """Skip on a machine that lacks what the test needs; under CI=1 (which installs it) fail instead."""
+    if os.environ.get("CI"):
+        pytest.fail(f"{reason} (CI=1: the CI machine must have it)")
+    pytest.skip(reason)
+
+
 @pytest.fixture(scope="module", autouse=True)
 def compiled_loop_library():
     """The loop's library, built once; without a C++ compiler the module is skipped (the engine says why when used)."""
@@ -24,7 +32,7 @@ def compiled_loop_library():
     try:
         return load_library()
     except LoopUnavailable as err:
-        pytest.skip(f"compiled loop unavailable: {err}")
+        _skip_unless_ci(f"compiled loop unavailable: {err}")
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +125,7 @@ def test_whole_scenario_is_the_same_run(params, scenario):
     # scenario (9.4 s indoor with its Zeno events, 13 s outdoor across grass and wood, the pushes, a rotor stuck
     # until the fall, a latency spike with late ticks, frozen and missing encoders, an IMU spike) is the same run.
     if not _numpy_exact():
-        pytest.skip("numpy's BLAS is not one the compiled loop can call: the engines agree to rounding only")
+        _skip_unless_ci("numpy's BLAS is not one the compiled loop can call: the engines agree to rounding only")
     if scenario.startswith("fault_"):
         scenario = SCENARIOS / f"{scenario}.toml"
     a = _run(params, scenario, "python")
@@ -193,7 +201,7 @@ def test_ported_plastic_impact_is_numpy_bit_for_bit():
 
     blas = numpy_blas()
     if blas is None:
-        pytest.skip("numpy's BLAS is not one the compiled loop can call")
+        _skip_unless_ci("numpy's BLAS is not one the compiled loop can call")
     lib = load_library()
     pointers = (ctypes.c_void_p * 4)(*blas)
     rng = np.random.default_rng(7)
