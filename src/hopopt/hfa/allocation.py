@@ -23,26 +23,30 @@ Choices the paper leaves open (each repeated where it is coded):
   paper), so `(M_t dt)_rp = (M_t^B dt)_xy` is exact and the body-z part is the
   uncontrolled yaw. The same projection is used in the leg QP, in the
   residual and in the rotor QP.
-* **Friction disk.** `||f_xy|| <= mu f_cz` is replaced by the regular
-  N-gon inscribed in it (N = `params.hfa.friction_polygon_sides`, vertices at
-  the world azimuths 2 pi k / N): rows `n_k . f_xy <= mu f_cz cos(pi/N)`.
-  Inscribed, so every polygon force is inside the true disk; it loses at most
-  the fraction `1 - cos(pi/N)` of the disk radius (7.6 % for N = 8, the
-  default). On the QP optimum this costs at most
-  `(1 - cos(pi/N)) ||(r_c x [f_xy*; 0])_rp||` of the roll/pitch moment error,
-  f_xy* the exact-disk optimum (`friction_polygon_moment_error_bound`): the
-  scaled point `cos(pi/N) f_xy*` is polygon- and torque-feasible (convex
-  combination with the feasible f_xy = 0). The bound holds whenever f_xy = 0
-  is torque-feasible; above that vertical force (see the next point) it is
-  not claimed. The polygon rows' lower bounds are
-  redundant (`-(mu f_cz + 1 N)`, `-(mu + 1)` in the scaled QP below), so
-  every row is finite and two-sided (no infinities in the generated C).
+* **Friction disk, exactly.** `||f_xy||_2 <= mu f_cz` is enforced as the
+  disk it is (to rounding: the output is pulled inside it exactly, see
+  "Exact feasibility"). ProxSuite first solves the QP with the disk relaxed
+  to the regular N-gon *circumscribed* about it (N =
+  `params.hfa.friction_polygon_sides`, rows `n_k . y <= mu`, normals at the
+  world azimuths (2k + 1) pi / N): a linear QP that contains the disk, so it
+  is feasible whenever the disk QP is, and whose polished solution names the
+  active torque rows. `solve_disk_qp` (`hopopt.hfa.disk`) then returns the
+  exact disk optimum by enumerating the active sets of the 2-variable
+  problem (interior; disk alone, a secular equation solved by Newton;
+  one torque half-plane; disk and one half-plane, the circle-line points;
+  two half-planes, a vertex), trying ProxSuite's active set first: it is
+  exact whatever ProxSuite returned, even when ProxSuite failed (then
+  without the hint), and the onboard twin's default build runs the same
+  enumeration without ProxSuite (`runtime/hfa_disk_qp.hpp`). The polygon
+  rows' lower bounds are redundant (`-(mu + 1)`), so every row is finite
+  and two-sided (no infinities in the generated C). `friction_bound_active`
+  means the disk: `||f_xy|| >= mu f_cz - ACTIVE_TOLERANCE`.
 * **Torque-infeasible vertical force.** Before the QP is posed, `f_cz_des`
   is checked against `f_cz_max`, the largest vertical force for which a
   feasible f_xy is known in closed form: f_xy = 0 (limit
   `tau_max / max_j |(J^T R^T e_z)_j|`) or the force along the leg axis, from
-  the foot through the CoM, clipped to the friction polygon (no moment about
-  the CoM; limit `tau_max / max_j |(J^T R^T [y_axial; 1])_j|`). If `f_cz_des`
+  the foot through the CoM, clipped to 99 % of the friction disk (no moment
+  about the CoM; limit `tau_max / max_j |(J^T R^T [y_axial; 1])_j|`). If `f_cz_des`
   exceeds `(1 - SCALED_FORCE_MARGIN) f_cz_max` (1 %), it is scaled to that and
   `f_cz_scaled` says so; the QP is then still solved at the scaled force.
   **This departs from the issue text**, which asks for f_xy = 0 after the
@@ -51,17 +55,17 @@ Choices the paper leaves open (each repeated where it is coded):
   authority) cannot cancel, and in closed loop the robot pitched over within
   50 ms of such a stance tick (indoor scenario, t = 1.65 s). The solver's
   point is afterwards pulled toward the known feasible point (0 or the axial
-  force) until every row holds exactly. With `f_cz_cmd = 0` (the paper's
-  max(0, .) active) the polygon is a point and no QP is solved. The solver is
-  never handed an infeasible QP.
+  force) until every row and the disk hold exactly. With `f_cz_cmd = 0` (the
+  paper's max(0, .) active) the disk is a point and no QP is solved. The
+  solvers are never handed an infeasible QP.
 * **Stance QP scaling.** The objective is `||A f_xy + b||^2` with
   A = P hat(r_c) [e_x e_y] (2 x 2). The QP handed to ProxSuite is posed in
-  the friction usage `y = f_xy / f_cz_cmd` (dimensionless, polygon rows
-  `n_k . y <= mu cos(pi/N)` of fixed size), with the objective divided by
+  the friction usage `y = f_xy / f_cz_cmd` (dimensionless: the disk
+  `||y|| <= mu` and the polygon rows `n_k . y <= mu` of fixed size), with the objective divided by
   `s = f_cz (f_cz |A|_F^2 + |A|_F |b|)` and the torque rows divided by
   tau_max, so H, g and the rows are O(1) at any vertical force. Posed in
   newtons, a stance with a few millinewtons of vertical force (start and end
-  of stance) has a friction polygon 1e-4 the size of the torque rows and
+  of stance) has a friction disk 1e-4 the size of the torque rows and
   ProxSuite declares it infeasible or stops far from the optimum; scaled, it
   solves at every force. The optimum is the same (positive scalings).
 * **Stance QP conditioning.** A is singular only when r_c is horizontal,
@@ -82,9 +86,10 @@ Choices the paper leaves open (each repeated where it is coded):
   baseline `T_base / 3` on each rotor produces no moment for a symmetric Y
   layout (sum r_i parallel to e_3), which the default geometry is.
 * **Exact feasibility of the output.** ProxSuite meets its constraints to
-  `eps_abs`, the polished point to 1e-12. The output Functions scale the QP
-  solution toward 0 (always feasible) by the largest `alpha` in [0, 1] that
-  satisfies every row exactly, and clip hip torques and thrusts to their
+  `eps_abs`, the polished and the disk points to 1e-12. The output Functions
+  scale the QP solution toward the anchor (always feasible) by the largest
+  `alpha` in [0, 1] that satisfies every row and the disk (a quadratic in
+  alpha) exactly, and clip hip torques and thrusts to their
   limits (a round-off guard), so the commands never break a bound.
 * **Solution polish.** Every solved QP is polished (`polish_qp`): the exact
   optimum of the equality-constrained QP on the active set ProxSuite
@@ -96,9 +101,14 @@ Choices the paper leaves open (each repeated where it is coded):
   solution is a deterministic function of the QP data (the onboard twin
   matches it to ~1e-14). A rejected polish keeps ProxSuite's solution and
   sets `polish_failed`. The warm start stays ProxSuite's own iterate.
-* **Solver failure.** A status other than solved, or a non-finite solution,
-  falls back to f_xy = 0 (stance) or dt = 0 (rotors at T_base / 3); the
-  result says `fallback` and the next solve starts cold. QP data that are
+* **Solver failure.** Stance: the disk finish runs whatever ProxSuite
+  returned (its status stays in `solver_status`, its iterations in
+  `iterations`); only a disk QP that `solve_disk_qp` reports infeasible or
+  not convex (never posed by this module: see the anchor above) falls back
+  to f_xy = 0, pulled to the anchor by the output Function. Rotors: a
+  ProxSuite status other than solved, or a non-finite solution, falls back
+  to dt = 0 (rotors at T_base / 3). The result says `fallback` and the next
+  ProxSuite solve starts cold. QP data that are
   not finite (an overflowed intermediate) are not handed to ProxSuite (it
   iterated to max_iter on them, seconds per solve): that solve fails at once
   (`solver_status` "NON_FINITE_DATA", 0 iterations).
@@ -117,6 +127,8 @@ import numpy as np
 import proxsuite
 
 from hopopt.checks import finite_matrix, finite_vector
+from hopopt.hfa.disk import DiskActiveSet, DiskQPResult, DiskStatus
+from hopopt.hfa.disk import _solve as _solve_disk
 from hopopt.hfa.planner import BufferedFunction
 from hopopt.hfa.polish import (  # noqa: F401  (re-exported: part of this module's API)
     POLISH_DUAL_TOLERANCE,
@@ -141,7 +153,6 @@ __all__ = [
     "propeller_residual",
     "flight_allocation",
     "friction_polygon",
-    "friction_polygon_moment_error_bound",
     "rp_projection_sx",
     "build_functions",
     "ACTIVE_TOLERANCE",
@@ -159,7 +170,7 @@ __all__ = [
 # physically meaningful margin.
 ACTIVE_TOLERANCE = 1e-6
 
-# Below this vertical force (N) the friction polygon is a point: f_xy = 0, no QP.
+# Below this vertical force (N) the friction disk is a point: f_xy = 0, no QP.
 ZERO_FORCE = 1e-9
 
 # ProxSuite's primal/dual infeasibility thresholds for the HFA QPs (see _DenseQP).
@@ -188,24 +199,16 @@ class QPStatus(IntEnum):
 
 
 def friction_polygon(sides: int) -> tuple[np.ndarray, float]:
-    """Outward unit normals (sides, 2) of the inscribed regular polygon and its inradius ratio cos(pi / sides).
+    """Outward unit normals (sides, 2) of a regular polygon with edge normals at the azimuths (2k + 1) pi / sides, and cos(pi / sides).
 
-    Vertices at the world azimuths 2 pi k / sides on the unit circle; edge k
-    has normal angle (2k + 1) pi / sides.
+    The rows `normals @ y <= mu` are the polygon *circumscribed* about the
+    disk ||y|| <= mu (ProxSuite's relaxation in `StanceAllocator`; its
+    vertices lie at radius mu / cos(pi / sides), azimuths 2 pi k / sides).
     """
     if isinstance(sides, bool) or not isinstance(sides, (int, np.integer)) or sides < 3:
         raise ValueError(f"sides must be an integer >= 3 (got {sides!r})")
     angles = (2 * np.arange(sides) + 1) * np.pi / sides
     return np.stack([np.cos(angles), np.sin(angles)], axis=1), math.cos(math.pi / sides)
-
-
-def friction_polygon_moment_error_bound(sides: int, moment_of_disk_optimum: float) -> float:
-    """Upper bound (N m) on how much larger the polygon QP's roll/pitch moment error is than the exact disk's.
-
-    `moment_of_disk_optimum` is ||(r_c x [f_xy*; 0])_rp|| (N m) of the exact
-    disk optimum f_xy*; the bound is (1 - cos(pi / sides)) times it.
-    """
-    return (1.0 - math.cos(math.pi / sides)) * float(moment_of_disk_optimum)
 
 
 def rp_projection_sx(R):
@@ -236,18 +239,34 @@ def _row_scale_sx(slopes, lower, upper):
 # --------------------------------------------------------------------------- #
 
 
-def _stance_rows_sx(f_cz, R, J, normals, inradius_ratio, mu, tau_max):
-    """Physical constraint rows of `eq:stance_force_qp` in f_xy (N): C (N+3, 2), l, u, and J^T R^T.
+def _disk_scale_sx(anchor, step, radius):
+    """Largest alpha in [0, 1] with ||anchor + alpha step|| <= radius, when the full step leaves the disk (else 1).
 
-    Rows: polygon n_k . f_xy <= mu f_cz cos(pi/N) (lower bound the redundant
-    -(mu f_cz + 1 N)); torque -tau_max <= (-J^T R^T [f_xy; f_cz])_j <= tau_max.
+    The anchor is inside (||anchor|| < radius): the positive root of
+    ||step||^2 alpha^2 + 2 (anchor . step) alpha + ||anchor||^2 - radius^2,
+    each branch in the form without cancellation.
+    """
+    ss = ca.dot(step, step)
+    a_s = ca.dot(anchor, step)
+    c = ca.dot(anchor, anchor) - radius**2  # <= 0
+    end = anchor + step
+    root = ca.sqrt(ca.fmax(0, a_s**2 - ss * c))
+    alpha = ca.if_else(a_s >= 0, -c / ca.fmax(a_s + root, 1e-300), (root - a_s) / ca.fmax(ss, 1e-300))
+    return ca.if_else(ca.dot(end, end) > radius**2, ca.fmin(1, ca.fmax(0, alpha)), 1)
+
+
+def _stance_rows_sx(f_cz, R, J, normals, mu, tau_max):
+    """Physical constraint rows of ProxSuite's stance QP in f_xy (N): C (N+3, 2), l, u, and J^T R^T.
+
+    Rows: the circumscribed polygon n_k . f_xy <= mu f_cz (lower bound the
+    redundant -(mu f_cz + 1 N)); torque -tau_max <= (-J^T R^T [f_xy; f_cz])_j <= tau_max.
     """
     JtRt = J.T @ R.T  # tau_m = -J^T R^T f_c
     G = -JtRt[:, 0:2]
     torque_offset = -JtRt[:, 2] * f_cz
     sides = normals.shape[0]
     C = ca.vertcat(ca.DM(normals), G)
-    polygon_upper = ca.repmat(mu * f_cz * inradius_ratio, sides, 1)
+    polygon_upper = ca.repmat(mu * f_cz, sides, 1)
     polygon_lower = ca.repmat(-(mu * f_cz + 1.0), sides, 1)
     lower = ca.vertcat(polygon_lower, -tau_max - torque_offset)
     upper = ca.vertcat(polygon_upper, tau_max - torque_offset)
@@ -260,21 +279,21 @@ def _stance_rows_sx(f_cz, R, J, normals, inradius_ratio, mu, tau_max):
 SCALED_FORCE_MARGIN = 1e-2
 
 
-def _stance_anchor_sx(r_c, JtRt, normals, inradius_ratio, mu, tau_max):
+def _stance_anchor_sx(r_c, JtRt, mu, tau_max):
     """The force direction the leg can push hardest along without a moment, and the vertical limits.
 
     Returns (y_axial, f_cz_max_zero, f_cz_max): y_axial (2,) is f_xy / f_cz of
     the force along the leg axis (foot to CoM, zero moment about the CoM),
-    clipped to the friction polygon; f_cz_max_zero (N) is the largest vertical
-    force with f_xy = 0 inside the torque bound, f_cz_max (N) the larger of that
-    and the largest along y_axial. For every f_cz <= f_cz_max the stance QP is
-    feasible: f_xy = 0 is a feasible point up to f_cz_max_zero, f_cz y_axial
-    beyond it.
+    clipped to 99 % of the friction disk radius mu; f_cz_max_zero (N) is the
+    largest vertical force with f_xy = 0 inside the torque bound, f_cz_max (N)
+    the larger of that and the largest along y_axial. For every f_cz <=
+    f_cz_max the stance QP is feasible: f_xy = 0 is a feasible point up to
+    f_cz_max_zero, f_cz y_axial beyond it (strictly inside the disk).
     """
     d = -r_c  # from the foot to the CoM: the force on the body with no moment about the CoM
     y_axial = d[0:2] / ca.fmax(d[2], 1e-6)
-    reach = ca.mmax(ca.DM(normals) @ y_axial)
-    cap = (1 - SCALED_FORCE_MARGIN) * mu * inradius_ratio  # strictly inside the polygon
+    reach = ca.norm_2(y_axial)
+    cap = (1 - SCALED_FORCE_MARGIN) * mu  # strictly inside the disk
     y_axial = y_axial * ca.fmin(1, cap / ca.fmax(reach, 1e-12))
 
     def vertical_limit(y):
@@ -292,12 +311,12 @@ def _stance_anchor_point_sx(f_cz, y_axial, f_cz_max_zero):
 
 
 def build_functions(params: Params) -> dict[str, ca.Function]:
-    """The allocation Functions for one parameter set (limits, mu, polygon, rotor geometry baked in)."""
+    """The allocation Functions for one parameter set (limits, mu, polygon sides, rotor geometry baked in)."""
     if not isinstance(params, Params):
         raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
     limits, gains = params.robot.limits, params.hfa
     tau_max, mu = limits.tau_max, limits.mu
-    normals, inradius_ratio = friction_polygon(gains.friction_polygon_sides)
+    normals, _ = friction_polygon(gains.friction_polygon_sides)
     sides = normals.shape[0]
     options = {"cse": True}
 
@@ -315,9 +334,9 @@ def build_functions(params: Params) -> dict[str, ca.Function]:
 
     # --- stance QP data ------------------------------------------------ #
     JtRt = J.T @ R.T
-    # The QP at f_cz is feasible iff some f_xy in the polygon keeps every motor
+    # The QP at f_cz is feasible iff some f_xy in the disk keeps every motor
     # within tau_max; f_cz_max (closed form, see _stance_anchor_sx) guarantees one.
-    _, _, f_cz_max = _stance_anchor_sx(r_c, JtRt, normals, inradius_ratio, mu, tau_max)
+    _, _, f_cz_max = _stance_anchor_sx(r_c, JtRt, mu, tau_max)
     f_cz_scaled = f_cz_des > (1 - SCALED_FORCE_MARGIN) * f_cz_max
     f_cz = ca.if_else(f_cz_scaled, (1 - SCALED_FORCE_MARGIN) * f_cz_max, f_cz_des)
     # (r_c x f_c)_rp - (tau_des)_rp = A f_xy + b
@@ -328,11 +347,11 @@ def build_functions(params: Params) -> dict[str, ca.Function]:
     f_safe = ca.fmax(f_cz, ZERO_FORCE)
     norm_A = ca.norm_fro(A)
     s = ca.fmax(f_safe * (f_safe * norm_A**2 + norm_A * ca.norm_2(b)), 1e-300)
-    C_phys, lower_phys, upper_phys, _ = _stance_rows_sx(f_cz, R, J, normals, inradius_ratio, mu, tau_max)
+    C_phys, lower_phys, upper_phys, _ = _stance_rows_sx(f_cz, R, J, normals, mu, tau_max)
     G = C_phys[sides:, :]
     C = ca.vertcat(ca.DM(normals), f_safe * G / tau_max)
     lower = ca.vertcat(ca.DM.ones(sides, 1) * -(mu + 1.0), lower_phys[sides:] / tau_max)
-    upper = ca.vertcat(ca.DM.ones(sides, 1) * (mu * inradius_ratio), upper_phys[sides:] / tau_max)
+    upper = ca.vertcat(ca.DM.ones(sides, 1) * mu, upper_phys[sides:] / tau_max)
     H = 2 * f_safe**2 * (A.T @ A) / s
     g = 2 * f_safe * (A.T @ b) / s
     solve_needed = f_cz > ZERO_FORCE
@@ -346,18 +365,21 @@ def build_functions(params: Params) -> dict[str, ca.Function]:
     )
 
     # --- stance output: exact feasibility, eq:leg_mapping, tau_leg_alloc, eq:tau_residual
-    C_phys, lower_phys, upper_phys, JtRt = _stance_rows_sx(f_cz_cmd, R, J, normals, inradius_ratio, mu, tau_max)
-    y_axial, f_cz_max_zero, _ = _stance_anchor_sx(r_c, JtRt, normals, inradius_ratio, mu, tau_max)
+    C_phys, lower_phys, upper_phys, JtRt = _stance_rows_sx(f_cz_cmd, R, J, normals, mu, tau_max)
+    y_axial, f_cz_max_zero, _ = _stance_anchor_sx(r_c, JtRt, mu, tau_max)
     anchor = _stance_anchor_point_sx(f_cz_cmd, y_axial, f_cz_max_zero)
-    # Pull the solver's point toward the feasible anchor until every row holds exactly.
+    # Pull the solver's point toward the feasible anchor until the torque rows and the
+    # disk hold exactly (the polygon rows are ProxSuite's relaxation: not enforced here).
     step = f_cz_cmd * y - anchor
-    alpha = _row_scale_sx(C_phys @ step, lower_phys - C_phys @ anchor, upper_phys - C_phys @ anchor)
+    G_phys = C_phys[sides:, :]
+    alpha_rows = _row_scale_sx(G_phys @ step, lower_phys[sides:] - G_phys @ anchor, upper_phys[sides:] - G_phys @ anchor)
+    alpha = ca.fmin(alpha_rows, _disk_scale_sx(anchor, step, mu * f_cz_cmd))
     f_c = ca.vertcat(anchor + alpha * step, f_cz_cmd)
     tau_m_raw = -JtRt @ f_c
     tau_m = ca.fmin(tau_max, ca.fmax(-tau_max, tau_m_raw))
     tau_leg_alloc = ca.cross(r_c, f_c)
-    polygon_slack = ca.DM(normals) @ f_c[0:2] - mu * f_cz_cmd * inradius_ratio
-    friction_active = ca.logic_and(f_cz_cmd > ZERO_FORCE, ca.mmax(polygon_slack) >= -ACTIVE_TOLERANCE)
+    friction_slack = ca.norm_2(f_c[0:2]) - mu * f_cz_cmd  # N, the disk of eq:stance_force_qp
+    friction_active = ca.logic_and(f_cz_cmd > ZERO_FORCE, friction_slack >= -ACTIVE_TOLERANCE)
     torque_active = ca.mmax(ca.fabs(tau_m_raw)) >= tau_max - ACTIVE_TOLERANCE
     stance_output = ca.Function(
         "hfa_stance_force_output",
@@ -428,17 +450,18 @@ class StanceForceResult:
     tau_res: np.ndarray
     f_cz_des: float  # N, as requested
     f_cz_cmd: float  # N, after the torque-limit scaling
-    f_cz_max: float  # N, largest vertical force with f_xy = 0 inside the torque limit
+    f_cz_max: float  # N, largest vertical force with a known torque- and friction-feasible f_xy (0 or axial)
     f_cz_scaled: bool  # f_cz_des was above f_cz_max and was scaled (the QP still ran)
-    status: QPStatus
-    solver_status: str  # ProxSuite's status name, or "" when no QP was solved
-    iterations: int
-    friction_bound_active: bool
+    status: QPStatus  # SOLVED: the exact disk optimum; FAILED: disk QP infeasible / not convex / non-finite data
+    solver_status: str  # ProxSuite's status name (its polygon step), or "" when no QP was solved
+    iterations: int  # ProxSuite's iterations
+    friction_bound_active: bool  # ||f_xy|| >= mu f_cz - ACTIVE_TOLERANCE (the disk)
     torque_bound_active: bool
     fallback: bool  # the solver failed and f_xy = 0 was used
     alpha: float  # the exact-feasibility scale applied to the solver's f_xy (1: none)
-    solve_time_us: float  # update + solve + polish wall time, us (0 when no QP)
-    polish_failed: bool  # solved, but `polish_qp` rejected its point: ProxSuite's own y was used
+    solve_time_us: float  # ProxSuite update + solve + polish + disk finish wall time, us (0 when no QP)
+    polish_failed: bool  # ProxSuite solved, but `polish_qp` rejected its point: the disk finish ran without a hint
+    disk: DiskQPResult | None = None  # the exact disk solve (`solve_disk_qp`): active set, multipliers; None when not run
 
 
 @dataclass(frozen=True)
@@ -492,6 +515,7 @@ class _QPOutcome:
     iterations: int
     time_us: float
     polish_failed: bool  # solved, but the polish was rejected: x is ProxSuite's own solution
+    active: np.ndarray | None = None  # the accepted polish's working set (+1 upper / -1 lower / 0 per row), else None
 
 
 # `solver_status` of a QP not handed to ProxSuite because its data were not finite (status FAILED).
@@ -556,15 +580,19 @@ class _DenseQP:
         info = results.info
         x = results.x
         polish_failed = False
+        active = None
         if ok:
             polished = _polish(H, g, C, l, u, x, results.z)
             polish_failed = not polished.accepted
             x = polished.x if polished.accepted else x.copy()
+            active = polished.active if polished.accepted else None
         else:
             self.initialized = False  # do not warm-start from a failed solve
             x = None
         elapsed_us = (time.perf_counter() - start) * 1e6
-        return _QPOutcome(x=x, solver_status=info.status.name, iterations=iterations, time_us=elapsed_us, polish_failed=polish_failed)
+        return _QPOutcome(
+            x=x, solver_status=info.status.name, iterations=iterations, time_us=elapsed_us, polish_failed=polish_failed, active=active
+        )
 
     def _cold_solve(self, H, g, C, l, u) -> None:
         # A cold start must not depend on what the workspace solved before
@@ -600,11 +628,14 @@ def _check_params(params) -> Params:
 
 
 class StanceAllocator:
-    """Leg-first stance allocation `eq:stance_force_qp` with its own preallocated ProxSuite QP.
+    """Leg-first stance allocation `eq:stance_force_qp` on the exact friction disk, with its own preallocated ProxSuite QP.
 
     `solve(f_cz_des, tau_des, r_c, R, J) -> StanceForceResult`. One instance
-    per consumer (the controller owns one); consecutive solves are
-    warm-started from the previous solution.
+    per consumer (the controller owns one); consecutive ProxSuite solves are
+    warm-started from the previous solution. Each solve: ProxSuite on the
+    circumscribed-polygon relaxation, its polish, then `solve_disk_qp` on the
+    disk with the polished active set as the first candidate (see the module
+    docstring, "Friction disk, exactly").
     """
 
     def __init__(self, params: Params, eps_abs: float = EPS_ABS, max_iter: int = MAX_ITER):
@@ -614,6 +645,7 @@ class StanceAllocator:
         self._data = BufferedFunction(self.functions["hfa_stance_qp_data"])
         self._output = BufferedFunction(self.functions["hfa_stance_force_output"])
         self.sides = params.hfa.friction_polygon_sides
+        self.mu = float(params.robot.limits.mu)
         self._qp = _DenseQP(2, self.sides + 3, eps_abs, max_iter)
         self._zero_xy = np.zeros(2)
 
@@ -640,19 +672,40 @@ class StanceAllocator:
             finite_matrix("J", J),
         )
 
+    def _hint(self, active: np.ndarray | None) -> DiskActiveSet | None:
+        """The disk active set named by the polished polygon QP's working set (None without one)."""
+        if active is None:
+            return None
+        disk = bool(np.any(active[: self.sides] != 0))
+        planes = tuple(2 * j + (0 if side > 0 else 1) for j, side in enumerate(active[self.sides :]) if side != 0)
+        if len(planes) > 2 or (disk and len(planes) > 1):
+            return None
+        return DiskActiveSet(disk, planes)
+
     def solve_unchecked(self, f_cz_des: float, tau_des, r_c, R, J) -> StanceForceResult:
         """`solve` without the input checks (the controller's hot path; inputs come from its own Functions)."""
         H, g, C, l, u, f_cz_cmd, f_cz_max, f_cz_scaled, solve_needed = self._data(f_cz_des, tau_des, r_c, R, J)
         f_cz_cmd = float(f_cz_cmd)
         y = self._zero_xy
         status, solver_status, iterations, solve_time_us, fallback, polish_failed = QPStatus.SKIPPED, "", 0, 0.0, False, False
+        disk = None
         if solve_needed >= 0.5:
+            start = time.perf_counter()
             outcome = self._qp.solve(H, g, C, l, u)
-            solver_status, iterations, solve_time_us = outcome.solver_status, outcome.iterations, outcome.time_us
-            if outcome.x is None:
+            solver_status, iterations, polish_failed = outcome.solver_status, outcome.iterations, outcome.polish_failed
+            if outcome.solver_status == NON_FINITE_DATA:
                 status, fallback = QPStatus.FAILED, True
             else:
-                status, y, polish_failed = QPStatus.SOLVED, outcome.x, outcome.polish_failed
+                sides = self.sides
+                disk = _solve_disk(
+                    H.tolist(), g.ravel().tolist(), C[sides:].tolist(), l.ravel()[sides:].tolist(), u.ravel()[sides:].tolist(),
+                    self.mu, self._hint(outcome.active),
+                )
+                if disk.status == DiskStatus.SOLVED:
+                    status, y = QPStatus.SOLVED, disk.y
+                else:
+                    status, fallback = QPStatus.FAILED, True
+            solve_time_us = (time.perf_counter() - start) * 1e6
         f_c, tau_m, tau_leg_alloc, tau_res, alpha, friction_active, torque_active = self._output(
             y, f_cz_cmd, tau_des, r_c, R, J
         )
@@ -674,6 +727,7 @@ class StanceAllocator:
             alpha=float(alpha),
             solve_time_us=solve_time_us,
             polish_failed=polish_failed,
+            disk=disk,
         )
 
 
