@@ -1,24 +1,31 @@
 // hfa_runtime.cpp -- the onboard HFA step: glue around the generated CasADi
-// Functions, the phase machine state and the two ProxSuite dense QPs.
+// Functions, the phase machine state and the two allocation QPs.
 //
 // This file mirrors hopopt/hfa/controller.py (HFAController.step/_fault/reset),
 // hopopt/hfa/fsm.py (PhaseMachine.update) and hopopt/hfa/allocation.py
-// (_DenseQP.solve, polish_qp, StanceAllocator/PropellerAllocator.solve_unchecked)
-// line by line: every number comes from a generated Function, every branch reads the
-// same flag with the same `>= 0.5` test, and the QPs see the same data, the
-// same settings and the same init / update / warm-start sequence, followed by
-// the same solution polish. The API is documented in hfa_runtime.hpp.
+// (StanceAllocator/PropellerAllocator.solve_unchecked) line by line: every
+// number comes from a generated Function, every branch reads the same flag
+// with the same `>= 0.5` test, and the QPs see the same data. The API is
+// documented in hfa_runtime.hpp.
+//
+// The QPs (a compile-time choice, HFA_SOLVER_PROXSUITE):
+//   default ("exact"): the stance QP on the friction disk by hfa_disk_qp.hpp,
+//     the propeller QP by hfa_small_qp.hpp -- exact active-set enumerations
+//     with a fixed worst-case work bound, warm-started from the previous
+//     tick's active set; no ProxSuite, no solver temporaries;
+//   HFA_SOLVER_PROXSUITE=1 ("proxsuite"): Python's own sequence
+//     (hfa_proxsuite_qp.hpp): ProxSuite dense QPs with the Python settings,
+//     call sequence and warm starts, the solution polish, and for the stance
+//     QP the same disk finish (hfa_disk_qp.hpp) with the polished active set
+//     as its first candidate.
 //
 // No heap allocation after hfa_init: all buffers below are fixed-size members
 // of the workspace (sizes from hfa_config.h, checked against the generated
 // sparsity patterns at init), the CasADi work arrays are allocated once from
-// the *_work sizes, the QP data reach ProxSuite as Eigen::Ref views of
-// preallocated row-major matrices (ProxSuite's MatRef is row-major: a
-// column-major Map would make Eigen copy into a temporary), g/l/u are written
-// into ProxSuite's model directly (its update() copies them through heap
-// temporaries), the small Eigen temporaries ProxSuite's own solver code
-// makes are served by the workspace's preallocated arena (hfa_arena.h), and
-// the polish uses fixed-maximum-size Eigen storage on the stack.
+// the *_work sizes; in the proxsuite build the QP data reach ProxSuite as
+// Eigen::Ref views of preallocated row-major matrices, and the small Eigen
+// temporaries ProxSuite's own solver code makes are served by the
+// workspace's preallocated arena (hfa_arena.h).
 
 #include "hfa_runtime.hpp"
 
@@ -28,20 +35,24 @@
 #include <cstddef>
 #include <new>
 
-#include <Eigen/LU>
-#include <proxsuite/proxqp/dense/dense.hpp>
-
 #include "hfa_arena.h"
 #include "hfa_config.h"
+#include "hfa_disk_qp.hpp"
 #include "hfa_generated.h"
+#include "hfa_small_qp.hpp"
+
+#if defined(HFA_SOLVER_PROXSUITE) && HFA_SOLVER_PROXSUITE
+#include "hfa_proxsuite_qp.hpp"
+#define HFA_SOLVER_NAME "proxsuite"
+#else
+#define HFA_SOLVER_PROXSUITE 0
+#define HFA_SOLVER_NAME "exact"
+#endif
 
 #define HFA_API extern "C" __attribute__((visibility("default")))
 
 namespace {
 
-namespace pq = proxsuite::proxqp;
-using RowMat = pq::dense::Mat<double>;  // row-major dynamic (ProxSuite's layout)
-using Vec = pq::dense::Vec<double>;
 using Clock = std::chrono::steady_clock;
 
 typedef int (*GeneratedFunction)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
@@ -73,413 +84,117 @@ void copy3(double* dst, const double* src) {
 void zero3(double* dst) { dst[0] = dst[1] = dst[2] = 0.0; }
 
 // ---------------------------------------------------------------------------
-// Solution polishing: hopopt.hfa.polish.polish_qp / _polish, step for step
-// (same working-set rule, candidate order, independence test, drop/add
-// decisions and tolerances; see the Python docstring for the why). Only the
-// arithmetic of the KKT solve differs (Eigen's PartialPivLU here, LAPACK's
-// dgesv there: both LU with partial pivoting), so the two agree to rounding
-// times the KKT condition number (<= ~1e5 here). Everything lives in
-// fixed-size storage on the stack: no heap allocation.
+// The two allocation QPs (StanceAllocator / PropellerAllocator's solve step)
 // ---------------------------------------------------------------------------
 
-constexpr int kMaxN = 3;  // variables of the larger QP (the rotor QP)
-constexpr int kMaxRows = kStanceNIn > kPropNIn ? kStanceNIn : kPropNIn;
-constexpr int kMaxKkt = 2 * kMaxN;  // n + at most n independent active rows
-static_assert(kStanceN <= kMaxN && kPropN <= kMaxN, "polish storage too small");
+constexpr int kStanceSides = kStanceNIn - 3;  // polygon rows before the 3 torque rows
+static_assert(kStanceSides >= 3, "HFA_STANCE_N_IN: polygon sides + 3 torque rows");
 
-// = hopopt.hfa.allocation.POLISH_PRIMAL_TOLERANCE / POLISH_DUAL_TOLERANCE /
-// POLISH_INDEPENDENCE_TOLERANCE (tests/test_codegen_onboard.py checks them).
-constexpr double kPolishPrimalTolerance = 1e-12;
-constexpr double kPolishDualTolerance = 1e-12;
-constexpr double kPolishIndependenceTolerance = 1e-6;
-// = hopopt.hfa.allocation.INFEASIBILITY_TOLERANCE (ProxSuite's eps_primal_inf / eps_dual_inf).
-constexpr double kInfeasibilityTolerance = 1e-12;
+// Outcome of one QP solve: the status for the diagnostics and the point.
+struct QPOutcome {
+  bool ok = false;             // a point in x (else the caller's fallback)
+  int iterations = 0;          // ProxSuite iterations (proxsuite) / KKT candidates (exact)
+  bool polish_failed = false;  // proxsuite build: solved, but the polish was rejected
+};
 
-using KktMatrix = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor, kMaxKkt, kMaxKkt>;
-using KktVector = Eigen::Matrix<double, Eigen::Dynamic, 1, Eigen::ColMajor, kMaxKkt, 1>;
+// StanceAllocator: the exact disk optimum of eq:stance_force_qp in y = f_xy / f_cz. Data column-major
+// (hfa_stance_qp_data): H (2 x 2), g, C (kStanceNIn x 2; the torque rows after the polygon), l, u.
+struct StanceSolver {
+  double mu;
+#if HFA_SOLVER_PROXSUITE
+  hfa_proxsuite::DenseQP qp;
+  explicit StanceSolver(const hfa_options_t& o) : mu(HFA_MU), qp(kStanceN, kStanceNIn, o.eps_abs, o.max_iter) {}
+  void reset() { qp.reset(); }
+#else
+  hfa_disk::ActiveSet warm;  // the previous tick's active set: tried first
+  bool has_warm = false;
+  explicit StanceSolver(const hfa_options_t&) : mu(HFA_MU) {}
+  void reset() { has_warm = false; }
+#endif
 
-// Orthonormal basis of the working set's row space (modified Gram-Schmidt).
-struct RowBasis {
-  double q[kMaxN][kMaxN];
-  int size = 0;
-  int n = 0;
-
-  // _unit_residual: the unit residual of row i of C (norm `norm` > 0) against
-  // the basis in `out`; false when it keeps no more than the independence
-  // tolerance (dependent).
-  bool residual(const RowMat& C, int i, double norm, double* out) const {
-    double v[kMaxN];
-    for (int j = 0; j < n; ++j) v[j] = C(i, j) / norm;
-    for (int b = 0; b < size; ++b) {
-      double d = 0.0;
-      for (int j = 0; j < n; ++j) d += q[b][j] * v[j];
-      for (int j = 0; j < n; ++j) v[j] = v[j] - d * q[b][j];
+  QPOutcome solve(const double* H, const double* g, const double* C, const double* l, const double* u, double* y) {
+    QPOutcome outcome;
+    hfa_disk::Result disk;
+#if HFA_SOLVER_PROXSUITE
+    // ProxSuite on the circumscribed polygon, its polish; then the disk finish (_hint of allocation.py).
+    qp.load(H, g, C, l, u);
+    double x[kStanceN];
+    const bool solved = qp.solve(x, &outcome.iterations);
+    outcome.polish_failed = qp.polish_failed;
+    if (qp.non_finite) return outcome;
+    hfa_disk::ActiveSet hint;
+    bool use_hint = solved && qp.has_active;
+    if (use_hint) {
+      for (int i = 0; i < kStanceSides; ++i) hint.disk = hint.disk || qp.active[i] != 0;
+      for (int j = 0; j < 3; ++j) {
+        const int side = qp.active[kStanceSides + j];
+        if (side == 0) continue;
+        if (hint.n_planes == 2) {
+          use_hint = false;
+          break;
+        }
+        hint.planes[hint.n_planes++] = 2 * j + (side > 0 ? 0 : 1);
+      }
+      if (hint.disk && hint.n_planes > 1) use_hint = false;
     }
-    double squares = 0.0;
-    for (int j = 0; j < n; ++j) squares += v[j] * v[j];
-    const double length = std::sqrt(squares);
-    if (!(length > kPolishIndependenceTolerance)) return false;
-    for (int j = 0; j < n; ++j) out[j] = v[j] / length;
-    return true;
-  }
-
-  void append(const double* unit) {
-    for (int j = 0; j < n; ++j) q[size][j] = unit[j];
-    ++size;
+    hfa_disk::solve_disk_qp(H, g, C + kStanceSides, kStanceNIn, l + kStanceSides, u + kStanceSides, 3, mu,
+                            use_hint ? &hint : nullptr, &disk);
+#else
+    if (!(all_finite(H, kStanceN * kStanceN) && all_finite(g, kStanceN) && all_finite(C, kStanceNIn * kStanceN) &&
+          all_finite(l, kStanceNIn) && all_finite(u, kStanceNIn))) {
+      has_warm = false;  // NON_FINITE_DATA, as in Python
+      return outcome;
+    }
+    hfa_disk::solve_disk_qp(H, g, C + kStanceSides, kStanceNIn, l + kStanceSides, u + kStanceSides, 3, mu,
+                            has_warm ? &warm : nullptr, &disk);
+    outcome.iterations = disk.candidates;
+    has_warm = disk.status == hfa_disk::kDiskSolved;
+    if (has_warm) warm = disk.active;
+#endif
+    if (disk.status != hfa_disk::kDiskSolved) return outcome;
+    y[0] = disk.y[0];
+    y[1] = disk.y[1];
+    outcome.ok = true;
+    return outcome;
   }
 };
 
-// polish_qp: exact optimum of min 1/2 x'Hx + g'x s.t. l <= Cx <= u from
-// ProxSuite's (x, z). Working-set row i with side s (+1 upper, -1 lower) is
-// a_i'x <= b_i with a_i = s C_i and multiplier w_i = s z_i >= 0. Everything
-// is stack storage of fixed maximum size.
-class Polisher {
- public:
-  Polisher(const RowMat& H, const Vec& g, const RowMat& C, const Vec& l, const Vec& u)
-      : H_(H), g_(g), C_(C), l_(l), u_(u), n_(static_cast<int>(H.rows())), m_(static_cast<int>(C.rows())) {
-    basis_.n = n_;
-    for (int i = 0; i < m_; ++i) {
-      double squares = 0.0;
-      for (int j = 0; j < n_; ++j) squares += C_(i, j) * C_(i, j);
-      norms_[i] = std::sqrt(squares);
-    }
-    double g_max = 1.0;
-    for (int j = 0; j < n_; ++j) {
-      g_max = std::max(g_max, std::fabs(g_(j)));
-      minus_g_[j] = -g_(j);
-    }
-    dual_tolerance_ = kPolishDualTolerance * g_max;
-    budget_ = 4 * (n_ + m_);
-  }
+// PropellerAllocator: eq:prop_residual_lsq in dt (N). Data column-major (hfa_propeller_qp_data): H (3 x 3), g,
+// C (4 x 3), l, u.
+struct PropellerSolver {
+#if HFA_SOLVER_PROXSUITE
+  hfa_proxsuite::DenseQP qp;
+  explicit PropellerSolver(const hfa_options_t& o) : qp(kPropN, kPropNIn, o.eps_abs, o.max_iter) {}
+  void reset() { qp.reset(); }
+#else
+  hfa_small::ActiveSet warm;  // the previous tick's working set: tried first
+  bool has_warm = false;
+  explicit PropellerSolver(const hfa_options_t&) {}
+  void reset() { has_warm = false; }
+#endif
 
-  // True with the polished point in x_out when accepted; x_out untouched otherwise.
-  bool run(const Vec& x, const Vec& z, double* x_out) {
-    // 1. working set by OSQP's rule (slack below the multiplier), largest |z| first
-    int candidate_row[kMaxRows], candidate_side[kMaxRows], n_candidates = 0;
-    double candidate_key[kMaxRows];
-    for (int i = 0; i < m_; ++i) {
-      double value = 0.0;
-      for (int j = 0; j < n_; ++j) value += C_(i, j) * x(j);
-      int side;
-      if (u_(i) - value < z(i)) {
-        side = 1;
-      } else if (value - l_(i) < -z(i)) {
-        side = -1;
-      } else {
-        continue;
-      }
-      if (!(norms_[i] > 0.0)) continue;
-      // insertion sort on (-|z_i|, i): i increases, so equal keys stay in index order
-      const double key = -std::fabs(z(i));
-      int at = n_candidates;
-      while (at > 0 && candidate_key[at - 1] > key) {
-        candidate_key[at] = candidate_key[at - 1];
-        candidate_row[at] = candidate_row[at - 1];
-        candidate_side[at] = candidate_side[at - 1];
-        --at;
-      }
-      candidate_key[at] = key;
-      candidate_row[at] = i;
-      candidate_side[at] = side;
-      ++n_candidates;
+  QPOutcome solve(const double* H, const double* g, const double* C, const double* l, const double* u, double* x) {
+    QPOutcome outcome;
+#if HFA_SOLVER_PROXSUITE
+    qp.load(H, g, C, l, u);
+    outcome.ok = qp.solve(x, &outcome.iterations);
+    outcome.polish_failed = qp.polish_failed;
+#else
+    if (!(all_finite(H, kPropN * kPropN) && all_finite(g, kPropN) && all_finite(C, kPropNIn * kPropN) &&
+          all_finite(l, kPropNIn) && all_finite(u, kPropNIn))) {
+      has_warm = false;
+      return outcome;
     }
-    for (int c = 0; c < n_candidates && k_ < n_; ++c) {
-      const int i = candidate_row[c];
-      double unit[kMaxN];
-      if (basis_.residual(C_, i, norms_[i], unit)) {
-        basis_.append(unit);
-        working_row_[k_] = i;
-        working_side_[k_] = candidate_side[c];
-        ++k_;
-      }
-    }
-
-    double x_working[kMaxN], w[kMaxN];
-    bool ok = equality_qp(x_working, w);
-    while (ok) {
-      // 3. the most violated row (first one on ties); none beyond the tolerance: accept
-      double violation = -INFINITY;
-      int p = -1, side_p = 0;
-      for (int i = 0; i < m_; ++i) {
-        double value = 0.0;
-        for (int j = 0; j < n_; ++j) value += C_(i, j) * x_working[j];
-        const double over = value - u_(i), under = l_(i) - value;
-        if (over > violation) {
-          violation = over;
-          p = i;
-          side_p = 1;
-        }
-        if (under > violation) {
-          violation = under;
-          p = i;
-          side_p = -1;
-        }
-      }
-      if (violation <= kPolishPrimalTolerance) {
-        for (int j = 0; j < n_; ++j) x_out[j] = x_working[j];
-        return true;
-      }
-      if (!(norms_[p] > 0.0)) return false;  // a constant row out of its bounds
-      for (int j = 0; j < k_; ++j) {
-        if (working_row_[j] == p) return false;  // a working row out of its bound
-      }
-      // 4. Goldfarb-Idnani: raise w_p from 0 along the dual path keeping the
-      // working rows active; a working multiplier reaching 0 first leaves.
-      double a_p[kMaxN], minus_a_p[kMaxN], unit_p[kMaxN], zeros[kMaxN] = {};
-      for (int j = 0; j < n_; ++j) {
-        a_p[j] = side_p * C_(p, j);
-        minus_a_p[j] = -a_p[j];
-      }
-      bool independent_p = basis_.residual(C_, p, norms_[p], unit_p);
-      while (true) {
-        if (solves_ >= budget_) return false;
-        if (!solve_kkt(minus_a_p, zeros)) return false;
-        double d[kMaxN], r[kMaxN];
-        for (int j = 0; j < n_; ++j) d[j] = solution_(j);
-        for (int j = 0; j < k_; ++j) r[j] = working_side_[j] * solution_(n_ + j);
-        double a_d = 0.0;
-        for (int j = 0; j < n_; ++j) a_d += a_p[j] * d[j];
-        const double curvature = -a_d;  // d'Hd > 0 unless a_p depends on the working rows
-        const double t_full = independent_p && curvature > 0.0 ? violation / curvature : INFINITY;
-        double t_partial = INFINITY;
-        int blocking = -1;
-        for (int j = 0; j < k_; ++j) {
-          if (r[j] < 0.0) {
-            const double t = std::max(w[j], 0.0) / -r[j];
-            if (t < t_partial) {
-              t_partial = t;
-              blocking = j;
-            }
-          }
-        }
-        if (t_full == INFINITY && t_partial == INFINITY) return false;  // infeasible
-        if (t_partial < t_full) {
-          for (int j = 0; j < k_; ++j) w[j] = w[j] + t_partial * r[j];
-          violation -= t_partial * curvature;
-          remove(blocking, w);
-          if (!rebuild_basis()) return false;
-          independent_p = basis_.residual(C_, p, norms_[p], unit_p);
-          continue;
-        }
-        working_row_[k_] = p;
-        working_side_[k_] = side_p;
-        ++k_;
-        basis_.append(unit_p);
-        break;
-      }
-      ok = equality_qp(x_working, w);  // the exact point of the new working set
-    }
-    return false;
-  }
-
- private:
-  // [H C_W'; C_W 0] [top; bottom unknowns] = [top; bottom] by LU with partial pivoting.
-  bool solve_kkt(const double* top, const double* bottom) {
-    ++solves_;
-    const int size = n_ + k_;
-    K_.setZero(size, size);
-    rhs_.resize(size);
-    for (int a = 0; a < n_; ++a) {
-      for (int b = 0; b < n_; ++b) K_(a, b) = H_(a, b);
-      rhs_(a) = top[a];
-    }
-    for (int j = 0; j < k_; ++j) {
-      const int i = working_row_[j];
-      for (int b = 0; b < n_; ++b) {
-        K_(n_ + j, b) = C_(i, b);
-        K_(b, n_ + j) = C_(i, b);
-      }
-      rhs_(n_ + j) = bottom[j];
-    }
-    const Eigen::PartialPivLU<KktMatrix> lu(K_);
-    solution_ = lu.solve(rhs_);
-    for (int a = 0; a < size; ++a) {
-      if (!std::isfinite(solution_(a))) return false;  // singular (dgesv's info != 0 in Python)
-    }
-    return true;
-  }
-
-  // 2. x and w of the equality-constrained QP on the working set, dropping the
-  // most wrong-signed multiplier (per unit row norm) until none is left.
-  bool equality_qp(double* x_working, double* w) {
-    while (solves_ < budget_) {
-      double bounds[kMaxN];
-      for (int j = 0; j < k_; ++j) bounds[j] = working_side_[j] > 0 ? u_(working_row_[j]) : l_(working_row_[j]);
-      if (!solve_kkt(minus_g_, bounds)) return false;
-      double worst = -dual_tolerance_;
-      int worst_j = -1;
-      for (int j = 0; j < k_; ++j) {
-        w[j] = working_side_[j] * solution_(n_ + j);
-        if (w[j] * norms_[working_row_[j]] < worst) {
-          worst = w[j] * norms_[working_row_[j]];
-          worst_j = j;
-        }
-      }
-      if (worst_j < 0) {
-        for (int j = 0; j < n_; ++j) x_working[j] = solution_(j);
-        return true;
-      }
-      remove(worst_j, w);
-      if (!rebuild_basis()) return false;
-    }
-    return false;
-  }
-
-  void remove(int j_remove, double* w) {
-    for (int j = j_remove; j + 1 < k_; ++j) {
-      working_row_[j] = working_row_[j + 1];
-      working_side_[j] = working_side_[j + 1];
-      w[j] = w[j + 1];
-    }
-    --k_;
-  }
-
-  // A subset of independent rows is independent (the residuals only grow):
-  // cannot fail but for round-off.
-  bool rebuild_basis() {
-    basis_.size = 0;
-    for (int j = 0; j < k_; ++j) {
-      double unit[kMaxN];
-      if (!basis_.residual(C_, working_row_[j], norms_[working_row_[j]], unit)) return false;
-      basis_.append(unit);
-    }
-    return true;
-  }
-
-  const RowMat& H_;
-  const Vec& g_;
-  const RowMat& C_;
-  const Vec& l_;
-  const Vec& u_;
-  const int n_, m_;
-  double norms_[kMaxRows];
-  double minus_g_[kMaxN];
-  double dual_tolerance_ = 0.0;
-  int budget_ = 0;
-  int solves_ = 0;
-  int working_row_[kMaxN] = {};
-  int working_side_[kMaxN] = {};
-  int k_ = 0;
-  RowBasis basis_;
-  KktMatrix K_;
-  KktVector rhs_, solution_;
-};
-
-bool polish_qp(const RowMat& H, const Vec& g, const RowMat& C, const Vec& l, const Vec& u, const Vec& x, const Vec& z,
-               double* x_out) {
-  Polisher polisher(H, g, C, l, u);
-  return polisher.run(x, z, x_out);
-}
-
-// A ProxSuite dense QP allocated once; init on the first solve, then update +
-// warm-started solve, then polish_qp (hopopt.hfa.allocation._DenseQP).
-struct DenseQP {
-  pq::dense::QP<double> qp;
-  RowMat H, C;
-  Vec g, l, u;
-  bool initialized = false;
-  bool polish_failed = false;  // last solve: solved, but the polish was rejected
-  int n, n_in;
-
-  DenseQP(int n_, int n_in_, double eps_abs, int max_iter)
-      : qp(n_, 0, n_in_), H(n_, n_), C(n_in_, n_), g(n_), l(n_in_), u(n_in_), n(n_), n_in(n_in_) {
-    qp.settings.eps_abs = eps_abs;
-    qp.settings.eps_rel = 0.0;
-    qp.settings.max_iter = max_iter;
-    qp.settings.initial_guess = pq::InitialGuessStatus::WARM_START_WITH_PREVIOUS_RESULT;
-    qp.settings.verbose = false;
-    qp.settings.eps_primal_inf = kInfeasibilityTolerance;  // as in Python: feasible by construction
-    qp.settings.eps_dual_inf = kInfeasibilityTolerance;
-    H.setZero();
-    C.setZero();
-    g.setZero();
-    l.setZero();
-    u.setZero();
-  }
-
-  void reset() { initialized = false; }
-
-  // CasADi outputs are column-major: transpose into the row-major buffers.
-  void load(const double* H_cm, const double* g_, const double* C_cm, const double* l_, const double* u_) {
-    for (int j = 0; j < n; ++j) {
-      for (int i = 0; i < n; ++i) H(i, j) = H_cm[i + n * j];
-      for (int i = 0; i < n_in; ++i) C(i, j) = C_cm[i + n_in * j];
-      g(j) = g_[j];
-    }
-    for (int i = 0; i < n_in; ++i) {
-      l(i) = l_[i];
-      u(i) = u_[i];
-    }
-  }
-
-  // Returns true with x in `x_out` on success (polished, or ProxSuite's own x
-  // with polish_failed set); status/iterations always set.
-  bool solved() const {
-    bool ok = qp.results.info.status == pq::QPSolverOutput::PROXQP_SOLVED;
-    for (int i = 0; ok && i < n; ++i) ok = std::isfinite(qp.results.x(i));
-    return ok;
-  }
-
-  void cold_solve(const pq::dense::MatRef<double>& H_ref, const pq::dense::VecRef<double>& g_ref,
-                  const pq::dense::MatRef<double>& C_ref, const pq::dense::VecRef<double>& l_ref,
-                  const pq::dense::VecRef<double>& u_ref) {
-    // A cold start must not depend on what the workspace solved before
-    // (reset -> reproducible runs; failure -> no garbage warm start).
-    qp.settings.initial_guess = pq::InitialGuessStatus::NO_INITIAL_GUESS;
-    qp.init(H_ref, g_ref, proxsuite::nullopt, proxsuite::nullopt, C_ref, l_ref, u_ref);
-    qp.solve();
-    qp.settings.initial_guess = pq::InitialGuessStatus::WARM_START_WITH_PREVIOUS_RESULT;
-    initialized = true;
-  }
-
-  bool solve(double* x_out, int* iterations) {
-    const pq::dense::MatRef<double> H_ref(H), C_ref(C);
-    const pq::dense::VecRef<double> g_ref(g), l_ref(l), u_ref(u);
-    polish_failed = false;
-    if (!(all_finite(H.data(), n * n) && all_finite(g.data(), n) && all_finite(C.data(), n_in * n) &&
-          all_finite(l.data(), n_in) && all_finite(u.data(), n_in))) {
-      // Non-finite data (an overflowed intermediate): ProxSuite would run to
-      // max_iter on it, for seconds; fail at once, as in Python.
-      *iterations = 0;
-      initialized = false;
-      return false;
-    }
-    const bool warm = initialized;
-    if (warm) {
-      // The Python controller calls update(H=, g=, C=, l=, u=). ProxSuite's
-      // update copies g, l and u through `.eval()`, which makes heap
-      // temporaries; writing them into the model directly is exactly what
-      // that copy does (dense::update only assigns them), so pass H and C
-      // alone (they are assigned without temporaries and still trigger the
-      // refactorization, as H and C did).
-      qp.model.g = g;
-      qp.model.l = l;
-      qp.model.u = u;
-      qp.update(H_ref, proxsuite::nullopt, proxsuite::nullopt, proxsuite::nullopt, C_ref, proxsuite::nullopt,
-                proxsuite::nullopt);
-      qp.solve();
-    } else {
-      cold_solve(H_ref, g_ref, C_ref, l_ref, u_ref);
-    }
-    *iterations = static_cast<int>(qp.results.info.iter);
-    bool ok = solved();
-    if (!ok && warm) {
-      // ProxSuite sometimes reports a feasible-by-construction QP infeasible
-      // from a warm start; one retry from scratch, exactly as in Python.
-      cold_solve(H_ref, g_ref, C_ref, l_ref, u_ref);
-      *iterations += static_cast<int>(qp.results.info.iter);
-      ok = solved();
-    }
-    if (!ok) {
-      initialized = false;  // do not warm-start from a failed solve
-      return false;
-    }
-    // The warm start stays ProxSuite's own iterate (qp.results untouched), as in Python.
-    if (!polish_qp(H, g, C, l, u, qp.results.x, qp.results.z, x_out)) {
-      polish_failed = true;
-      for (int i = 0; i < n; ++i) x_out[i] = qp.results.x(i);
-    }
-    return true;
+    hfa_small::Result result;
+    hfa_small::solve_small_qp(kPropN, kPropNIn, H, g, C, l, u, has_warm ? &warm : nullptr, &result);
+    outcome.iterations = result.candidates;
+    has_warm = result.status == hfa_small::kSmallSolved;
+    if (!has_warm) return outcome;
+    warm = result.active;
+    for (int i = 0; i < kPropN; ++i) x[i] = result.x[i];
+    outcome.ok = true;
+#endif
+    return outcome;
   }
 };
 
@@ -550,14 +265,14 @@ struct hfa_workspace {
   double thrusts[3], delta_t_cmd[3], tau_rotor[3], prop_alpha, thrust_active;
   double zeros[3] = {0.0, 0.0, 0.0};
 
-  DenseQP stance;
-  DenseQP propeller;
+  StanceSolver stance;
+  PropellerSolver propeller;
   hfa_arena_t arena = {nullptr, 0, 0, static_cast<size_t>(-1), 0, 0};
 
   explicit hfa_workspace(const hfa_options_t& o)
       : options(o),
-        stance(kStanceN, kStanceNIn, o.eps_abs, o.max_iter),
-        propeller(kPropN, kPropNIn, o.eps_abs, o.max_iter) {
+        stance(o),
+        propeller(o) {
     const double base = o.propellers_enabled ? HFA_T_BASE_PER_ROTOR : 0.0;
     safe_thrusts[0] = safe_thrusts[1] = safe_thrusts[2] = base;
     set_nominal_targets();
@@ -777,13 +492,13 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
     stance_status = HFA_QP_SKIPPED;
     if (ws->solve_needed >= 0.5) {
       const Clock::time_point qp_start = Clock::now();
-      ws->stance.load(ws->sH, ws->sg, ws->sC, ws->sl, ws->su);
       double x[kStanceN];
-      const bool ok = ws->stance.solve(x, &stance_iterations);
+      const QPOutcome outcome = ws->stance.solve(ws->sH, ws->sg, ws->sC, ws->sl, ws->su, x);
       stance_time_us = elapsed_us(qp_start);
-      if (ok) {
+      stance_iterations = outcome.iterations;
+      polish_failed = outcome.polish_failed;
+      if (outcome.ok) {
         stance_status = HFA_QP_SOLVED;
-        polish_failed = ws->stance.polish_failed;
         ws->y[0] = x[0];
         ws->y[1] = x[1];
       } else {
@@ -830,13 +545,13 @@ int step(const hfa_inputs_t* in, hfa_outputs_t* out, hfa_workspace* ws) {
   if (ws->options.propellers_enabled) {
     ws->call(hfa_propeller_qp_data, {tau_res, ws->R_cm}, {ws->pH, ws->pg, ws->pC, ws->pl, ws->pu});
     const Clock::time_point qp_start = Clock::now();
-    ws->propeller.load(ws->pH, ws->pg, ws->pC, ws->pl, ws->pu);
     double x[kPropN];
-    const bool ok = ws->propeller.solve(x, &propeller_iterations);
+    const QPOutcome outcome = ws->propeller.solve(ws->pH, ws->pg, ws->pC, ws->pl, ws->pu, x);
     propeller_time_us = elapsed_us(qp_start);
-    if (ok) {
+    propeller_iterations = outcome.iterations;
+    if (outcome.ok) {
       propeller_status = HFA_QP_SOLVED;
-      polish_failed = polish_failed || ws->propeller.polish_failed;
+      polish_failed = polish_failed || outcome.polish_failed;
       copy3(ws->delta_t, x);
     } else {
       propeller_status = HFA_QP_FAILED;
@@ -1040,6 +755,7 @@ HFA_API const char* hfa_fault_reason(int fault_code) {
 }
 
 HFA_API const char* hfa_fingerprint(void) { return HFA_FINGERPRINT; }
+HFA_API const char* hfa_solver(void) { return HFA_SOLVER_NAME; }
 HFA_API int hfa_abi_version(void) { return HFA_ABI_VERSION; }
 HFA_API int hfa_sizeof_inputs(void) { return static_cast<int>(sizeof(hfa_inputs_t)); }
 HFA_API int hfa_sizeof_outputs(void) { return static_cast<int>(sizeof(hfa_outputs_t)); }
