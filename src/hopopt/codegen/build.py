@@ -10,7 +10,7 @@ The commands, with the tools resolved, are (see `hopopt.codegen.bundle` for
 why each flag):
 
     gcc -std=c99 -O2 -ffp-contract=off -fPIC -c hfa_generated.c -o hfa_generated.o
-    g++ -std=c++17 -O2 -ffp-contract=off -fPIC -DNDEBUG -fvisibility=hidden -fvisibility-inlines-hidden -I. \\
+    g++ -std=c++17 -O2 -ffp-contract=off -fPIC [-DHFA_SOLVER_PROXSUITE=1] -DNDEBUG -fvisibility=hidden -fvisibility-inlines-hidden -I. \\
         -isystem third_party/proxsuite/include -isystem third_party/eigen/include -c hfa_runtime.cpp -o hfa_runtime_raw.o
     objcopy --redefine-sym malloc=hfa_rt_malloc ... hfa_runtime_raw.o hfa_runtime.o   (REDIRECTED_SYMBOLS)
     g++ -std=c++17 -O2 -ffp-contract=off -fPIC -fvisibility=hidden -I. -c hfa_arena.cpp -o hfa_arena.o
@@ -23,9 +23,12 @@ why each flag):
 (the products are linked under a temporary name and renamed into place, so a
 failed or interrupted build never leaves a half-written library.)
 
-With the active-set polish on both sides (`hopopt.hfa.polish.polish_qp` and
-its C++ mirror) the step matches the Python controller on any ProxSuite
-build to rounding (about 1e-13); `native=True` adds `-march=native` (wider
+The default build ("exact") solves both QPs with the small exact solvers of
+`runtime/hfa_disk_qp.hpp` / `hfa_small_qp.hpp` (no ProxSuite code compiled:
+a few seconds); `solver="proxsuite"` (build.sh's HFA_SOLVER=proxsuite)
+compiles the Python controller's own sequence instead (ProxSuite, the
+active-set polish, the disk finish). Either matches the Python controller
+to rounding (about 1e-12); `native=True` adds `-march=native` (wider
 Eigen vectors: faster on this CPU, not portable). The runtime object is
 compiled once and linked twice (the replay driver adds the
 allocation-counting `--wrap` options), because compiling the ProxSuite
@@ -46,6 +49,9 @@ from pathlib import Path
 
 from hopopt.codegen.bundle import (
     BUILD_SCRIPT_NAME,
+    DEFAULT_SOLVER,
+    SOLVERS,
+    check_solver,
     CONFIG_NAME,
     EIGEN_INCLUDE,
     GENERATED_NAME,
@@ -70,6 +76,8 @@ __all__ = [
     "build_onboard",
     "LIBRARY_NAME",
     "REPLAY_NAME",
+    "SOLVERS",
+    "DEFAULT_SOLVER",
 ]
 
 
@@ -87,6 +95,7 @@ class BuildResult:
     commands: tuple[str, ...]
     include_dirs: IncludeDirs  # the folder's third_party copies (proxsuite_version from its config.hpp)
     elapsed_s: float
+    solver: str = DEFAULT_SOLVER  # the QP solvers compiled in ("exact" or "proxsuite")
 
 
 def _tool(explicit: str | None, environment: str, default: str) -> str:
@@ -137,12 +146,14 @@ def build_commands(
     objcopy: str | None = None,
     native: bool = False,
     with_replay: bool = True,
+    solver: str = DEFAULT_SOLVER,
 ) -> tuple[str, ...]:
     """The shell commands `build_onboard` would have the folder's build.sh run (nothing is compiled)."""
     _check_flags(native, with_replay, False)
+    check_solver(solver)
     _exported_folder(out_dir)
     arch = ("-march=native",) if native else ()
-    return tuple(shlex.join(c) for c in resolve_commands(_tools(cxx, cc, objcopy), arch, with_replay))
+    return tuple(shlex.join(c) for c in resolve_commands(_tools(cxx, cc, objcopy), arch, with_replay, solver))
 
 
 def build_onboard(
@@ -154,6 +165,7 @@ def build_onboard(
     native: bool = False,
     with_replay: bool = True,
     verbose: bool = False,
+    solver: str = DEFAULT_SOLVER,
 ) -> BuildResult:
     """Build the folder `export_onboard` wrote into `libhfa_onboard.so` (+ `hfa_replay` when `with_replay`) with its build.sh.
 
@@ -161,17 +173,21 @@ def build_onboard(
     gcc / objcopy; always for this machine: $CROSS_COMPILE is cleared);
     native: add `-march=native` (not portable); verbose: pass build.sh's
     output (a line before each step, then the compiler's messages) to stdout
-    as it comes, flushed. Raises ValueError for a folder that was not
-    exported, FileNotFoundError for a missing tool, BuildError when a step
+    as it comes, flushed; solver: the QP solvers compiled in, "exact" (the
+    default: the small exact solvers) or "proxsuite" (ProxSuite + polish +
+    disk finish, the Python controller's sequence), build.sh's $HFA_SOLVER.
+    Raises ValueError for a folder that was not exported or an unknown solver, FileNotFoundError for a missing tool, BuildError when a step
     fails (with the output).
     """
     _check_flags(native, with_replay, verbose)
+    check_solver(solver)
     out = _exported_folder(out_dir)
     tools = _tools(cxx, cc, objcopy)
     arch = ("-march=native",) if native else ()
-    commands = tuple(shlex.join(c) for c in resolve_commands(tools, arch, with_replay))
+    commands = tuple(shlex.join(c) for c in resolve_commands(tools, arch, with_replay, solver))
     environment = {
         **os.environ, **tools, "CROSS_COMPILE": "", "HFA_ARCH_FLAGS": " ".join(arch), "HFA_REPLAY": "1" if with_replay else "0",
+        "HFA_SOLVER": solver,
     }
     shell = shutil.which("sh")
     if shell is None:
@@ -199,4 +215,5 @@ def build_onboard(
         commands=commands,
         include_dirs=_folder_includes(out),
         elapsed_s=elapsed,
+        solver=solver,
     )

@@ -31,6 +31,10 @@ __all__ = [
     "CONFIG_NAME",
     "MANIFEST_NAME",
     "RUNTIME_SOURCES",
+    "SOLVERS",
+    "DEFAULT_SOLVER",
+    "SOLVER_DEFINES",
+    "check_solver",
     "LIBRARY_NAME",
     "REPLAY_NAME",
     "BUILD_SCRIPT_NAME",
@@ -53,7 +57,16 @@ __all__ = [
 GENERATED_NAME = "hfa_generated"
 CONFIG_NAME = "hfa_config.h"
 MANIFEST_NAME = "hfa_manifest.json"
-RUNTIME_SOURCES: tuple[str, ...] = ("hfa_runtime.hpp", "hfa_runtime.cpp", "hfa_arena.h", "hfa_arena.cpp", "hfa_replay.cpp")
+RUNTIME_SOURCES: tuple[str, ...] = (
+    "hfa_runtime.hpp", "hfa_runtime.cpp", "hfa_disk_qp.hpp", "hfa_small_qp.hpp", "hfa_proxsuite_qp.hpp",
+    "hfa_arena.h", "hfa_arena.cpp", "hfa_replay.cpp",
+)
+# The QP solvers of a build (HFA_SOLVER of build.sh / CMake): the exact small solvers (default) or
+# ProxSuite + polish + the disk finish (the Python controller's own sequence), see hfa_runtime.cpp.
+SOLVERS: tuple[str, ...] = ("exact", "proxsuite")
+DEFAULT_SOLVER = "exact"
+# The compile definitions of each solver (for the runtime object only).
+SOLVER_DEFINES: dict[str, tuple[str, ...]] = {"exact": (), "proxsuite": ("-DHFA_SOLVER_PROXSUITE=1",)}
 LIBRARY_NAME = "libhfa_onboard.so"
 REPLAY_NAME = "hfa_replay"
 BUILD_SCRIPT_NAME = "build.sh"
@@ -87,8 +100,8 @@ REDIRECTED_SYMBOLS: tuple[tuple[str, str], ...] = (
 # Allocators the replay driver counts (GNU ld --wrap; hfa_replay.cpp).
 WRAPPED_ALLOCATORS: tuple[str, ...] = ("malloc", "calloc", "realloc", "aligned_alloc", "posix_memalign", "memalign")
 
-# Placeholders in BuildStep.command: the tools and the optional architecture flags.
-CC, CXX, OBJCOPY, ARCH = "<CC>", "<CXX>", "<OBJCOPY>", "<ARCH>"
+# Placeholders in BuildStep.command: the tools, the optional architecture flags and the solver's definitions.
+CC, CXX, OBJCOPY, ARCH, SOLVER = "<CC>", "<CXX>", "<OBJCOPY>", "<ARCH>", "<SOLVER>"
 _TOOLS = {CC: "CC", CXX: "CXX", OBJCOPY: "OBJCOPY"}
 
 _OPTIMIZE = ("-O2", "-ffp-contract=off")
@@ -115,9 +128,9 @@ BUILD_STEPS: tuple[BuildStep, ...] = (
         (CC, "-std=c99", *_OPTIMIZE, "-fPIC", ARCH, "-c", f"{GENERATED_NAME}.c", "-o", f"{GENERATED_NAME}.o"),
     ),
     BuildStep(
-        "compiling hfa_runtime.cpp (glue and ProxSuite QPs: the slow step, 20-60 s)",
+        "compiling hfa_runtime.cpp (glue and QP solvers; with HFA_SOLVER=proxsuite the slow step, 20-60 s)",
         (
-            CXX, "-std=c++17", *_OPTIMIZE, "-fPIC", ARCH, *_RUNTIME_FLAGS, "-I.",
+            CXX, "-std=c++17", *_OPTIMIZE, "-fPIC", ARCH, SOLVER, *_RUNTIME_FLAGS, "-I.",
             "-isystem", PROXSUITE_INCLUDE, "-isystem", EIGEN_INCLUDE, "-c", "hfa_runtime.cpp", "-o", "hfa_runtime_raw.o",
         ),
     ),
@@ -157,12 +170,22 @@ def build_steps(with_replay: bool = True) -> tuple[BuildStep, ...]:
     return tuple(step for step in BUILD_STEPS if with_replay or not step.replay)
 
 
-def resolve_commands(tools: dict[str, str], arch_flags: tuple[str, ...], with_replay: bool = True) -> tuple[tuple[str, ...], ...]:
-    """The argument lists of a build with `tools` ({"CC": ..., "CXX": ..., "OBJCOPY": ...}) and `arch_flags`.
+def check_solver(solver) -> str:
+    """`solver` if it is one of `SOLVERS`, else ValueError naming them."""
+    if not isinstance(solver, str) or solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(repr(s) for s in SOLVERS)} (got {solver!r})")
+    return solver
+
+
+def resolve_commands(
+    tools: dict[str, str], arch_flags: tuple[str, ...], with_replay: bool = True, solver: str = DEFAULT_SOLVER
+) -> tuple[tuple[str, ...], ...]:
+    """The argument lists of a build with `tools` ({"CC": ..., "CXX": ..., "OBJCOPY": ...}), `arch_flags` and `solver`.
 
     A tool given as several words (e.g. "ccache g++") is split as the shell
     splits the unquoted `$CXX` of build.sh.
     """
+    defines = SOLVER_DEFINES[check_solver(solver)]
     missing = sorted(set(_TOOLS.values()) - set(tools))
     if missing:
         raise ValueError(f"tools must name CC, CXX and OBJCOPY (missing {', '.join(missing)})")
@@ -174,6 +197,8 @@ def resolve_commands(tools: dict[str, str], arch_flags: tuple[str, ...], with_re
                 words += shlex.split(tools[_TOOLS[word]])
             elif word == ARCH:
                 words += list(arch_flags)
+            elif word == SOLVER:
+                words += list(defines)
             else:
                 words.append(word)
         commands.append(tuple(words))
@@ -189,6 +214,8 @@ def _shell_words(step: BuildStep) -> str:
             parts.append(f"${_TOOLS[word]}")  # unquoted: "ccache g++" works, as in make
         elif word == ARCH:
             parts.append("$HFA_ARCH_FLAGS")
+        elif word == SOLVER:
+            parts.append("$HFA_SOLVER_FLAGS")
         else:
             parts.append(shlex.quote(word))
     return " ".join(parts)
@@ -212,6 +239,8 @@ def render_build_script() -> str:
         "#                   CFLAGS / CXXFLAGS are ignored on purpose: the flags below are part of the match",
         "#                   with the Python controller (-ffp-contract=off above all)",
         "#   HFA_REPLAY      1 (default): also build hfa_replay; 0: the library only",
+        "#   HFA_SOLVER      exact (default): the exact small QP solvers (hfa_disk_qp.hpp, hfa_small_qp.hpp);",
+        "#                   proxsuite: ProxSuite + polish + disk finish, the Python controller's own sequence",
         "set -eu",
         'cd "$(dirname "$0")"',
         'if [ "${1:-}" = clean ]; then',
@@ -224,6 +253,11 @@ def render_build_script() -> str:
         'OBJCOPY="${OBJCOPY:-${CROSS_COMPILE}objcopy}"',
         'HFA_ARCH_FLAGS="${HFA_ARCH_FLAGS:-}"',
         'HFA_REPLAY="${HFA_REPLAY:-1}"',
+        f'HFA_SOLVER="${{HFA_SOLVER:-{DEFAULT_SOLVER}}}"',
+        'case "$HFA_SOLVER" in',
+        *(f"  {name}) HFA_SOLVER_FLAGS={shlex.quote(' '.join(flags))} ;;" for name, flags in SOLVER_DEFINES.items()),
+        f'  *) echo "build.sh: HFA_SOLVER must be {" or ".join(SOLVERS)} (got $HFA_SOLVER)" >&2; exit 2 ;;',
+        "esac",
         'case "$HFA_REPLAY" in',
         f"  0) total={n_library} ;;",
         f"  1) total={len(BUILD_STEPS)} ;;",
@@ -249,6 +283,18 @@ def _cmake_list(words) -> str:
     return " ".join(words)
 
 
+def _cmake_solver() -> str:
+    """The CMake lines that turn HFA_SOLVER into the runtime's compile definitions (and reject other values)."""
+    lines = []
+    for k, (name, flags) in enumerate(SOLVER_DEFINES.items()):
+        keyword = "if" if k == 0 else "elseif"
+        lines.append(f'{keyword}(HFA_SOLVER STREQUAL "{name}")')
+        if flags:
+            lines.append(f"  target_compile_definitions(hfa_runtime_raw PRIVATE {' '.join(f.removeprefix('-D') for f in flags)})")
+    lines += ["else()", f'  message(FATAL_ERROR "HFA_SOLVER must be {" or ".join(SOLVERS)} (got ${{HFA_SOLVER}})")', "endif()"]
+    return "\n".join(lines)
+
+
 def render_cmakelists() -> str:
     """`CMakeLists.txt`: the targets of `BUILD_STEPS` with the same flags (CMake >= 3.13, any generator)."""
     # The flags are the tuples BUILD_STEPS is made of, so the two descriptions cannot drift apart.
@@ -259,7 +305,8 @@ def render_cmakelists() -> str:
 #   cmake -S . -B build && cmake --build build
 #   cross: cmake -S . -B build-aarch64 -DCMAKE_TOOLCHAIN_FILE={TOOLCHAIN_NAME} && cmake --build build-aarch64
 #
-# Options: -DHFA_REPLAY=OFF (library only), -DHFA_ARCH_FLAGS="-march=native" (faster here, not portable).
+# Options: -DHFA_REPLAY=OFF (library only), -DHFA_ARCH_FLAGS="-march=native" (faster here, not portable),
+# -DHFA_SOLVER=proxsuite (ProxSuite + polish + disk finish instead of the exact small QP solvers, the default).
 # Leave CMAKE_BUILD_TYPE empty: the flags below (-ffp-contract=off above all) are part of the match with the
 # Python controller. Needs objcopy (CMAKE_OBJCOPY, found next to the compiler) and GNU ld for hfa_replay.
 cmake_minimum_required(VERSION 3.13)
@@ -267,6 +314,8 @@ project(hfa_onboard LANGUAGES C CXX)
 
 option(HFA_REPLAY "also build the hfa_replay test driver" ON)
 set(HFA_ARCH_FLAGS "" CACHE STRING "extra flags for every compile, e.g. -march=native")
+set(HFA_SOLVER "{DEFAULT_SOLVER}" CACHE STRING "QP solvers: {' or '.join(SOLVERS)}")
+set_property(CACHE HFA_SOLVER PROPERTY STRINGS {' '.join(SOLVERS)})
 separate_arguments(HFA_ARCH_LIST UNIX_COMMAND "${{HFA_ARCH_FLAGS}}")
 if(NOT CMAKE_OBJCOPY)
   message(FATAL_ERROR "objcopy not found: pass -DCMAKE_OBJCOPY=<the target's objcopy>")
@@ -279,6 +328,7 @@ set_target_properties(hfa_generated PROPERTIES POSITION_INDEPENDENT_CODE ON)
 
 add_library(hfa_runtime_raw OBJECT hfa_runtime.cpp)
 target_compile_options(hfa_runtime_raw PRIVATE -std=c++17 ${{HFA_OPTIMIZE}} {_cmake_list(_RUNTIME_FLAGS)})
+{_cmake_solver()}
 target_include_directories(hfa_runtime_raw PRIVATE ${{CMAKE_CURRENT_SOURCE_DIR}})
 target_include_directories(hfa_runtime_raw SYSTEM PRIVATE
   ${{CMAKE_CURRENT_SOURCE_DIR}}/{PROXSUITE_INCLUDE} ${{CMAKE_CURRENT_SOURCE_DIR}}/{EIGEN_INCLUDE})

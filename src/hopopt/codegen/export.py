@@ -8,11 +8,14 @@ C99/C++17 compiler and GNU binutils (no Python; see its README.md):
   `HFAController(params).functions`), parameters baked in as constants;
 * `hfa_config.h`: the constants the glue needs outside the Functions
   (tau_max for the flight torque flag, T_base / 3, the default h_des, the
-  nominal held foot target and its IK, the stance QP row count, the default
+  nominal held foot target and its IK, the stance QP row count, the
+  friction coefficient of the disk finish, the default
   solver settings `EPS_ABS` / `MAX_ITER` of `hopopt.hfa.allocation`, the
   fingerprint), each float written with `repr` (shortest round trip, so the C
   double is the Python double);
-* the runtime sources `hfa_runtime.hpp`, `hfa_runtime.cpp`, `hfa_arena.h`,
+* the runtime sources `hfa_runtime.hpp`, `hfa_runtime.cpp`, the QP solvers
+  `hfa_disk_qp.hpp`, `hfa_small_qp.hpp` (default build) and
+  `hfa_proxsuite_qp.hpp` (`HFA_SOLVER=proxsuite`), `hfa_arena.h`,
   `hfa_arena.cpp`, `hfa_replay.cpp` (copied from the package's `codegen/runtime/`);
 * `build.sh`, `CMakeLists.txt`, `cmake/aarch64-linux-gnu.cmake`: the build
   (`hopopt.codegen.bundle`, relative paths only, tools overridable);
@@ -157,6 +160,7 @@ def _config_body(params: Params) -> str:
         f"#define HFA_T_BASE_PER_ROTOR {_c_double(limits.T_base / 3.0)}  /* N, safe thrust per rotor */",
         f"#define HFA_H_DES_DEFAULT {_c_double(params.hfa.h_des)}  /* m, Command(h_des=None) */",
         f"#define HFA_STANCE_N_IN {int(params.hfa.friction_polygon_sides) + 3}  /* polygon rows + 3 torque rows */",
+        f"#define HFA_MU {_c_double(limits.mu)}  /* friction coefficient: the disk ||y|| <= mu of the stance QP */",
         f"#define HFA_EPS_ABS_DEFAULT {_c_double(EPS_ABS)}",
         f"#define HFA_MAX_ITER_DEFAULT {int(MAX_ITER)}",
         f"#define HFA_P_FOOT_NOMINAL {_c_array(p_foot_nominal)}  /* m, body */",

@@ -13,9 +13,11 @@
   built from other sources is refused with ValueError), else in a per-user
   cache folder keyed by the sources' fingerprint (`$HOPOPT_CACHE_DIR`, else
   `$XDG_CACHE_HOME/hopopt`, else `~/.cache/hopopt`, then `codegen/<fingerprint>`),
-  so the first construction compiles for a few tens of seconds (saying so
-  in one line to stderr: "compiling the onboard HFA library (first use,
-  cached in PATH) ...") and later ones load at once, silently. The cached
+  so the first construction compiles (a few seconds for the default exact
+  solvers, a few tens with `solver="proxsuite"`; saying so in one line to
+  stderr: "compiling the onboard HFA library (... first use, cached in
+  PATH) ...") and later ones load at once, silently. The proxsuite build is
+  cached beside the default one (`<fingerprint>-proxsuite`). The cached
   folder is a complete exported folder (`hopopt codegen` output, with
   `hfa_replay`).
 
@@ -38,6 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hopopt.codegen.build import LIBRARY_NAME, build_onboard
+from hopopt.codegen.bundle import DEFAULT_SOLVER, SOLVERS, check_solver
 from hopopt.codegen.export import export_onboard, fingerprint
 from hopopt.hfa.allocation import EPS_ABS, MAX_ITER
 from hopopt.hfa.controller import DIAGNOSTIC_KEYS, DIAGNOSTIC_UNITS, check_controller_options, check_timing
@@ -55,6 +58,8 @@ __all__ = [
     "ABI_VERSION",
     "FAULT_REASONS",
     "default_cache_dir",
+    "cache_folder",
+    "SOLVERS",
     "inputs_record",
     "outputs_diagnostics",
     "write_inputs_file",
@@ -260,6 +265,8 @@ def _load_library(path: Path) -> ctypes.CDLL:
     lib = ctypes.CDLL(str(path))
     lib.hfa_fingerprint.restype = ctypes.c_char_p
     lib.hfa_fingerprint.argtypes = []
+    lib.hfa_solver.restype = ctypes.c_char_p
+    lib.hfa_solver.argtypes = []
     for name in ("hfa_abi_version", "hfa_sizeof_inputs", "hfa_sizeof_outputs", "hfa_sizeof_options"):
         getattr(lib, name).restype = ctypes.c_int
         getattr(lib, name).argtypes = []
@@ -295,7 +302,8 @@ class OnboardHFA:
     Args:
         library: path of `libhfa_onboard.so`.
         propellers_enabled, roll_pitch_des, eps_abs, max_iter: `hfa_options_t`
-            (the `HFAController` constructor options).
+            (the `HFAController` constructor options; eps_abs and max_iter are
+            ProxSuite's and only act in a `solver="proxsuite"` build).
 
     `reset(inputs | None)`, `step(inputs) -> (return code, outputs)`; the
     outputs Structure is reused by the next step (copy what must be kept).
@@ -311,6 +319,7 @@ class OnboardHFA:
         self.library_path = path
         self._lib = _load_library(path)
         self.fingerprint: str = self._lib.hfa_fingerprint().decode()
+        self.solver: str = self._lib.hfa_solver().decode()  # "exact" or "proxsuite" (the build's HFA_SOLVER)
         options = HFAOptions()
         options.propellers_enabled = int(propellers_enabled)
         options.roll_pitch_des[0], options.roll_pitch_des[1] = float(rp[0]), float(rp[1])
@@ -372,8 +381,9 @@ def default_cache_dir() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "hopopt"
 
 
-def _library_fingerprint(library: Path) -> str:
-    return _load_library(library).hfa_fingerprint().decode()
+def _library_identity(library: Path) -> tuple[str, str]:
+    lib = _load_library(library)
+    return lib.hfa_fingerprint().decode(), lib.hfa_solver().decode()
 
 
 def _announce(line: str) -> None:
@@ -381,7 +391,16 @@ def _announce(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def _ensure_library(params: Params, build_dir) -> Path:
+def cache_folder(params: Params, solver: str = DEFAULT_SOLVER) -> Path:
+    """The cached build of `params` with `solver`: `codegen/<fingerprint>` (exact) or `codegen/<fingerprint>-proxsuite`."""
+    check_solver(solver)
+    expected = fingerprint(params)
+    name = expected if solver == DEFAULT_SOLVER else f"{expected}-{solver}"
+    return default_cache_dir() / "codegen" / name
+
+
+def _ensure_library(params: Params, build_dir, solver: str = DEFAULT_SOLVER) -> Path:
+    check_solver(solver)
     expected = fingerprint(params)
     if build_dir is not None:
         if not isinstance(build_dir, (str, Path)):
@@ -389,28 +408,33 @@ def _ensure_library(params: Params, build_dir) -> Path:
         folder = Path(build_dir)
         library = folder / LIBRARY_NAME
         if not library.is_file():
-            _announce(f"compiling the onboard HFA library into {folder} (no {LIBRARY_NAME} there yet) ...")
+            _announce(f"compiling the onboard HFA library ({solver} QP solvers) into {folder} (no {LIBRARY_NAME} there yet) ...")
             export_onboard(params, folder)
-            build_onboard(folder)
-        found = _library_fingerprint(library)
+            build_onboard(folder, solver=solver)
+        found, found_solver = _library_identity(library)
         if found != expected:
             raise ValueError(
                 f"build_dir {str(folder)!r} holds a library built from other sources or parameters "
                 f"(fingerprint {found[:12]}..., these parameters give {expected[:12]}...); "
                 "re-export and rebuild it (hopopt codegen --out DIR) or pass another build_dir"
             )
+        if found_solver != solver:
+            raise ValueError(
+                f"build_dir {str(folder)!r} holds a library built with solver={found_solver!r}, not {solver!r}; "
+                f"rebuild it (HFA_SOLVER={solver} sh build.sh) or pass another build_dir"
+            )
         return library
-    folder = default_cache_dir() / "codegen" / expected
+    folder = cache_folder(params, solver)
     library = folder / LIBRARY_NAME
     if not library.is_file():
         # Build beside the final folder and rename it into place, so concurrent
         # first runs never load a half-written library.
         folder.parent.mkdir(parents=True, exist_ok=True)
-        _announce(f"compiling the onboard HFA library (first use, cached in {folder}) ...")
+        _announce(f"compiling the onboard HFA library ({solver} QP solvers; first use, cached in {folder}) ...")
         staging = Path(tempfile.mkdtemp(prefix=f"{expected[:12]}.", dir=folder.parent))
         try:
             export_onboard(params, staging)
-            build_onboard(staging)
+            build_onboard(staging, solver=solver)
             try:
                 os.rename(staging, folder)
             except OSError:
@@ -419,9 +443,12 @@ def _ensure_library(params: Params, build_dir) -> Path:
         finally:
             if staging.exists():
                 shutil.rmtree(staging, ignore_errors=True)
-    found = _library_fingerprint(library)
-    if found != expected:
-        raise ValueError(f"cached onboard library {str(library)!r} has fingerprint {found[:12]}..., expected {expected[:12]}...; delete the folder")
+    found, found_solver = _library_identity(library)
+    if found != expected or found_solver != solver:
+        raise ValueError(
+            f"cached onboard library {str(library)!r} has fingerprint {found[:12]}... and solver {found_solver!r}, "
+            f"expected {expected[:12]}... and {solver!r}; delete the folder"
+        )
     return library
 
 
@@ -435,7 +462,12 @@ class OnboardHFAController:
     Args:
         params: what `hopopt.params.load()` returns (baked into the build).
         build_dir: folder of the build (see the module docstring); None: the cache.
-        propellers_enabled, roll_pitch_des, eps_abs, max_iter: as `HFAController`.
+        propellers_enabled, roll_pitch_des, eps_abs, max_iter: as `HFAController`
+            (eps_abs and max_iter are ProxSuite's: they act only with solver="proxsuite").
+        solver: the QP solvers of the build, "exact" (default: the small exact
+            solvers, `runtime/hfa_disk_qp.hpp` and `hfa_small_qp.hpp`) or
+            "proxsuite" (ProxSuite + polish + disk finish, the Python
+            controller's own sequence); each is cached separately.
 
     `step(t, estimate, command) -> Actuation` with `tau_m` (3,) N m,
     `thrusts` (3,) N and the diagnostics of `HFAController` (same keys;
@@ -453,16 +485,18 @@ class OnboardHFAController:
         eps_abs: float = EPS_ABS,
         max_iter: int = MAX_ITER,
         timing=None,
+        solver: str = DEFAULT_SOLVER,
     ):
         if not isinstance(params, Params):
             raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
+        self.solver = check_solver(solver)
         propellers_enabled, rp, eps_abs, max_iter = check_controller_options(propellers_enabled, roll_pitch_des, eps_abs, max_iter)
         self.params = params
         self.timing = check_timing(timing, "hfa-onboard")
         self.rate_hz: float = params.hfa.rate_hz
         self.propellers_enabled = propellers_enabled
         self.roll_pitch_des = rp
-        self.library_path = _ensure_library(params, build_dir)
+        self.library_path = _ensure_library(params, build_dir, self.solver)
         self.onboard = OnboardHFA(
             self.library_path, propellers_enabled=propellers_enabled, roll_pitch_des=rp, eps_abs=eps_abs, max_iter=max_iter
         )
