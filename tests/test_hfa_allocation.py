@@ -24,7 +24,6 @@ from hopopt.hfa.allocation import (
     build_functions,
     flight_allocation,
     friction_polygon,
-    friction_polygon_moment_error_bound,
     polish_qp,
     propeller_residual,
     stance_leg_force,
@@ -98,7 +97,7 @@ def leg_torques(f_c, R, J):
 # --------------------------------------------------------------------------- #
 
 
-def test_stance_force_respects_friction_polygon_and_torque_bound(params):
+def test_stance_force_respects_friction_disk_and_torque_bound(params):
     ran = []
 
     @PROPERTY
@@ -108,33 +107,28 @@ def test_stance_force_respects_friction_polygon_and_torque_bound(params):
         f_cz_des, tau_des, r_c, R, J = case
         result = stance_leg_force(f_cz_des, tau_des, r_c, R, J, params)
         mu, tau_max = params.robot.limits.mu, params.robot.limits.tau_max
-        normals, ratio = friction_polygon(params.hfa.friction_polygon_sides)
+        normals, _ = friction_polygon(params.hfa.friction_polygon_sides)
         f_c = result.f_c
         assert result.status in (QPStatus.SOLVED, QPStatus.SKIPPED) and not result.fallback
         assert f_c[2] == result.f_cz_cmd <= f_cz_des
-        assert np.all(normals @ f_c[:2] <= mu * f_c[2] * ratio + ROUND_OFF)  # inscribed polygon
-        assert np.linalg.norm(f_c[:2]) <= mu * f_c[2] + ROUND_OFF  # hence the true disk
+        assert np.linalg.norm(f_c[:2]) <= mu * f_c[2] * (1 + 1e-12)  # the exact disk of eq:stance_force_qp
+        assert result.friction_bound_active == bool(f_c[2] > 1e-9 and np.linalg.norm(f_c[:2]) >= mu * f_c[2] - 1e-6)
         tau_m = leg_torques(f_c, R, J)
         assert np.max(np.abs(tau_m)) <= tau_max + ROUND_OFF
         np.testing.assert_allclose(result.tau_m, tau_m, atol=1e-12)
         assert np.max(np.abs(result.tau_m)) <= tau_max
-        # The largest vertical force the leg can hold with any horizontal force in the polygon: an LP
-        # (scipy HiGHS), max f_z s.t. |J^T R^T f| <= tau_max, normals . f_xy <= mu cos(pi/N) f_z.
+        # An upper bound on the largest vertical force the leg can hold with any horizontal force in the
+        # disk: the LP (scipy HiGHS) over the circumscribed polygon (it contains the disk),
+        # max f_z s.t. |J^T R^T f| <= tau_max, normals . f_xy <= mu f_z.
         JtRt = J.T @ R.T
-        A_ub = np.vstack([JtRt, -JtRt, np.hstack([normals, -mu * ratio * np.ones((len(normals), 1))])])
+        A_ub = np.vstack([JtRt, -JtRt, np.hstack([normals, -mu * np.ones((len(normals), 1))])])
         b_ub = np.concatenate([np.full(6, tau_max), np.zeros(len(normals))])
         lp = linprog([0.0, 0.0, -1.0], A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 2 + [(0, None)], method="highs")
         assert lp.status == 0
         f_z_lp = -lp.fun
         # The allocator's f_cz_max is a force it can prove feasible: at least the f_xy = 0 bound
-        # (tau_max / max |(J^T R^T)_z|), at most the LP optimum.
+        # (tau_max / max |(J^T R^T)_z|), at most the LP optimum. (The commanded f_cz has the feasible f_c above.)
         assert tau_max / np.max(np.abs(JtRt[:, 2])) * (1 - 1e-12) <= result.f_cz_max <= f_z_lp * (1 + 1e-9)
-        # Whatever f_cz it commands has a feasible horizontal force: the LP at fixed f_z is feasible.
-        fixed = linprog([0.0, 0.0], A_ub=np.vstack([JtRt[:, :2], -JtRt[:, :2], normals]),
-                        b_ub=np.concatenate([tau_max - JtRt[:, 2] * f_c[2], tau_max + JtRt[:, 2] * f_c[2],
-                                             np.full(len(normals), mu * ratio * f_c[2])]),
-                        bounds=[(None, None)] * 2, method="highs")  # fmt: skip
-        assert fixed.status == 0
         # The documented choice (README, "Choices the paper leaves open"): scaled to 99 % of the largest
         # vertical force with a known feasible f_xy, only when f_cz_des is above that.
         if f_cz_des > 0.99 * result.f_cz_max:
@@ -177,8 +171,7 @@ def test_leg_first_when_unconstrained_optimum_is_feasible(params):
         _, _, r_c, R, J = case
         limits = params.robot.limits
         f_cz = load * limits.tau_max / np.max(np.abs((J.T @ R.T)[:, 2]))  # a fraction of the torque-limited force
-        _, ratio = friction_polygon(params.hfa.friction_polygon_sides)
-        f_xy = fraction * ratio * limits.mu * f_cz * np.array([math.cos(angle), math.sin(angle)])
+        f_xy = fraction * limits.mu * f_cz * np.array([math.cos(angle), math.sin(angle)])  # inside the disk
         f_target = np.array([f_xy[0], f_xy[1], f_cz])
         assume(np.max(np.abs(leg_torques(f_target, R, J))) < limits.tau_max - 1e-3)
         ran.append(1)
@@ -229,59 +222,52 @@ def _disk_optimum(f_cz, tau_des, r_c, R, J, mu, tau_max, starts):
     return best, A, b
 
 
-def test_stance_optimum_matches_scipy_on_exact_disk_within_polygon_error(params):
+def test_stance_optimum_matches_scipy_on_exact_disk(params):
+    """The allocator's moment error equals SLSQP's on the exact disk (never worse; SLSQP good to ~1e-6)."""
     ran = []
 
     @PROPERTY
     @given(case=stance_case(max_force=400.0, zero_force=False))
     def example(case):
         f_cz_des, tau_des, r_c, R, J = case
-        limits, sides = params.robot.limits, params.hfa.friction_polygon_sides
+        limits = params.robot.limits
         result = stance_leg_force(f_cz_des, tau_des, r_c, R, J, params)
         assume(result.status == QPStatus.SOLVED)
         f_cz = result.f_cz_cmd
-        # The documented bound rests on f_xy = 0 being feasible (see the allocation docstring); above
-        # that vertical force the QP is anchored on the axial force instead and the bound is not claimed.
-        assume(f_cz * np.max(np.abs((J.T @ R.T)[:, 2])) <= limits.tau_max)
         ran.append(1)
         x_disk, A, b = _disk_optimum(f_cz, tau_des, r_c, R, J, limits.mu, limits.tau_max, [np.zeros(2), result.f_c[:2]])
         assert x_disk is not None
-        err_poly = np.linalg.norm(A @ result.f_c[:2] + b)  # ||(r_c x f_c)_rp - (tau_des)_rp|| of the polygon QP
-        err_disk = np.linalg.norm(A @ x_disk + b)
-        # The polygon is inside the disk: never better; and worse by at most the documented bound.
-        assert err_poly >= err_disk - 1e-6
-        bound = friction_polygon_moment_error_bound(sides, np.linalg.norm(A @ x_disk))
-        assert err_poly <= err_disk + bound + 1e-6
-        # Where the disk optimum lies inside the polygon's inscribed circle, both problems have the same optimum.
-        _, ratio = friction_polygon(sides)
-        if np.linalg.norm(x_disk) < ratio * limits.mu * f_cz - 1e-3:
-            np.testing.assert_allclose(result.f_c[:2], x_disk, atol=1e-4 * max(1.0, f_cz / 100))
+        err = np.linalg.norm(A @ result.f_c[:2] + b)  # ||(r_c x f_c)_rp - (tau_des)_rp||
+        err_slsqp = np.linalg.norm(A @ x_disk + b)
+        # SLSQP's point may lie up to its 1e-9 feasibility tolerance outside the constraints (worth ~1e-9 of
+        # the error); the strict comparison is the Clarabel one of tests/test_hfa_disk.py.
+        assert err <= err_slsqp + 1e-8 * max(1.0, err_slsqp)
+        assert err >= err_slsqp - 1e-6
 
     example()
     assert len(ran) >= 450, len(ran)  # examples that passed assume(): hypothesis may stop early (filter_too_much is suppressed)
 
 
-def test_polygon_error_bound_is_attained_in_the_worst_direction(params):
-    """Friction-limited demand pointing at a polygon edge midpoint loses exactly 1 - cos(pi/N) of the disk's moment."""
+def test_friction_limited_demand_reaches_the_full_disk_in_every_direction(params):
+    """A demand ten times the friction limit, along a polygon edge normal or a vertex azimuth: ||f_xy|| = mu f_cz exactly.
+
+    (The inscribed octagon of the earlier allocator lost 1 - cos(pi/8) = 7.6 % of the radius along the edge normals.)
+    """
     limits, sides = params.robot.limits, params.hfa.friction_polygon_sides
-    normals, ratio = friction_polygon(sides)
-    assert ratio == pytest.approx(math.cos(math.pi / sides), rel=1e-15)
-    # Upright, vertical leg, a small vertical force (torque rows far away) and a huge demand along edge normal 0.
+    normals, _ = friction_polygon(sides)
     R = np.eye(3)
     q = _LEG.ik([0, 0, -0.44])
     J = _LEG.jacobian(q)
     r_c = np.array([0.0, 0.0, -0.44])
-    f_cz = 50.0
-    direction = np.array([normals[0, 0], normals[0, 1], 0.0])
-    tau_des = np.cross(r_c, 10 * limits.mu * f_cz * direction)  # needs ten times the friction limit
-    result = stance_leg_force(f_cz, tau_des, r_c, R, J, params)
-    assert result.friction_bound_active
-    np.testing.assert_allclose(result.f_c[:2], ratio * limits.mu * f_cz * direction[:2], atol=1e-6)
-    A, b, *_ = qp_terms(f_cz, tau_des, r_c, R, J)
-    x_disk = limits.mu * f_cz * direction[:2]
-    loss = np.linalg.norm(A @ result.f_c[:2] + b) - np.linalg.norm(A @ x_disk + b)
-    bound = friction_polygon_moment_error_bound(sides, np.linalg.norm(A @ x_disk))
-    assert loss == pytest.approx(bound, rel=1e-6)
+    f_cz = 50.0  # small: the torque rows are far away
+    for azimuth in (math.atan2(normals[0, 1], normals[0, 0]), 0.0, 2 * math.pi / sides, 1.0):
+        direction = np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
+        tau_des = np.cross(r_c, 10 * limits.mu * f_cz * direction)
+        result = stance_leg_force(f_cz, tau_des, r_c, R, J, params)
+        assert result.friction_bound_active and not result.torque_bound_active
+        np.testing.assert_allclose(result.f_c[:2], limits.mu * f_cz * direction[:2], rtol=0, atol=1e-9 * f_cz)
+        assert np.linalg.norm(result.f_c[:2]) <= limits.mu * f_cz * (1 + 1e-12)
+        assert result.disk.active.disk and not result.disk.active.planes and result.disk.kkt_verified
 
 
 def test_torque_infeasible_vertical_force_is_scaled_and_still_allocated(params):
@@ -320,21 +306,39 @@ def test_zero_vertical_force_gives_zero_contact_force(params):
     np.testing.assert_allclose(result.tau_res, tau_des, atol=0)
 
 
-def test_solver_failure_falls_back_to_zero_horizontal_force(params):
-    """A real ProxSuite run stopped after one iteration: the documented fallback, f_xy = 0."""
+def test_proxsuite_failure_does_not_change_the_stance_force(params):
+    """ProxSuite stopped after one iteration: the disk finish is exact without its hint, so f_c is unchanged (solver_status says it)."""
     R = rpy_to_R([0.1, 0.1, 0.0])
     p_foot = np.array([0.05, 0.02, -0.42])
     J = _LEG.jacobian(_LEG.ik(p_foot))
     args = (150.0, R @ [25.0, -20.0, 0.0], R @ p_foot, R, J)
     good = StanceAllocator(params).solve(*args)
     assert good.status == QPStatus.SOLVED and good.iterations > 1 and np.linalg.norm(good.f_c[:2]) > 1
-    failed = StanceAllocator(params, max_iter=1).solve(*args)
-    assert failed.status == QPStatus.FAILED and failed.fallback and failed.solver_status == "PROXQP_MAX_ITER_REACHED"
-    np.testing.assert_allclose(failed.f_c, [0.0, 0.0, 150.0], atol=0)
-    np.testing.assert_allclose(failed.tau_m, leg_torques(failed.f_c, R, J), atol=1e-12)
+    stopped = StanceAllocator(params, max_iter=1).solve(*args)
+    assert stopped.solver_status == "PROXQP_MAX_ITER_REACHED"
+    assert stopped.status == QPStatus.SOLVED and not stopped.fallback
+    np.testing.assert_allclose(stopped.f_c, good.f_c, rtol=0, atol=1e-12 * 150.0)
     rotor_failed = PropellerAllocator(params, max_iter=1).solve(R @ [-30.0, 12.0, 0.0], R)
     assert rotor_failed.status == QPStatus.FAILED and rotor_failed.fallback
     np.testing.assert_allclose(rotor_failed.thrusts, params.robot.limits.T_base / 3, atol=0)
+
+
+def test_infeasible_disk_qp_falls_back_to_the_anchor(params, monkeypatch):
+    """The documented fallback when solve_disk_qp reports INFEASIBLE (never posed: see the anchor): f_xy = 0 here."""
+    from hopopt.hfa import allocation as allocation_module
+    from hopopt.hfa.disk import DiskActiveSet, DiskQPResult, DiskStatus
+
+    def infeasible(*args):
+        return DiskQPResult(np.zeros(2), DiskStatus.INFEASIBLE, DiskActiveSet(False), 0.0, np.zeros(6), False, 36, 0, 0.0)
+
+    monkeypatch.setattr(allocation_module, "_solve_disk", infeasible)
+    R = rpy_to_R([0.1, 0.1, 0.0])
+    p_foot = np.array([0.05, 0.02, -0.42])
+    J = _LEG.jacobian(_LEG.ik(p_foot))
+    result = StanceAllocator(params).solve(150.0, R @ [25.0, -20.0, 0.0], R @ p_foot, R, J)
+    assert result.status == QPStatus.FAILED and result.fallback and result.disk.status == DiskStatus.INFEASIBLE
+    np.testing.assert_allclose(result.f_c, [0.0, 0.0, 150.0], atol=0)  # f_xy = 0 is feasible at 150 N here
+    np.testing.assert_allclose(result.tau_m, leg_torques(result.f_c, R, J), atol=1e-12)
 
 
 def test_warm_started_allocator_matches_fresh_solver(params):
@@ -530,7 +534,7 @@ def propeller_case(draw):
 
 
 def test_polished_stance_qp_satisfies_kkt():
-    """The polished stance QP (friction usage y) is an exact KKT point, and ProxSuite's own y obeys the error bound to it."""
+    """The polished polygon QP (friction usage y) is an exact KKT point, ProxSuite's own y obeys the error bound to it, and the disk finish is above it."""
     ran = []
 
     @POLISH_PROPERTY
@@ -553,10 +557,17 @@ def test_polished_stance_qp_satisfies_kkt():
         eigenvalues = np.linalg.eigvalsh(H)
         assert eigenvalues[-1] <= 10.0 * eigenvalues[0]
         assert np.max(np.abs(x_hat - polished.x)) <= math.sqrt(max(rhs, 0.0) / eigenvalues[0]) + 1e-12
-        # The allocator returns the polished point (exactly feasible: alpha = 1).
+        # The allocator returns the exact disk optimum: the polygon QP is its relaxation (circumscribed), so
+        # its polished objective is a lower bound, attained when the polished point lies inside the disk.
         result = stance_leg_force(*case, _PARAMS)
         assert result.status == QPStatus.SOLVED and not result.polish_failed
-        np.testing.assert_allclose(result.f_c[:2], f_cz_cmd * polished.x, rtol=0, atol=1e-9 * max(1.0, f_cz_cmd))
+        y = result.disk.y
+        objective = lambda x: 0.5 * x @ H @ x + g @ x  # noqa: E731
+        scale = max(1.0, abs(objective(polished.x)))
+        assert objective(y) >= objective(polished.x) - 1e-12 * scale
+        if np.linalg.norm(polished.x) <= _PARAMS.robot.limits.mu:
+            np.testing.assert_allclose(y, polished.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(result.f_c[:2], f_cz_cmd * y, rtol=0, atol=1e-9 * max(1.0, f_cz_cmd))
 
     example()
     assert len(ran) >= 270, len(ran)  # examples that passed assume(): hypothesis may stop early (filter_too_much is suppressed)
