@@ -24,7 +24,8 @@ of active constraints, and y* is then one of these candidates:
    1/radius (increasing and concave, so Newton from lambda = 0 approaches the
    root from below; kept inside a bisection bracket [0, ||g|| / radius] all
    the same) to machine precision, at most `DISK_NEWTON_MAX_ITERATIONS` steps;
-3. one half-plane: the minimizer on its line (closed form);
+3. one half-plane: the minimizer on its line (closed form, along the line
+   from its foot point);
 4. the disk and one half-plane: the (at most two) points where the line
    meets the circle;
 5. two half-planes: their vertex (skipped for parallel lines: two coincident
@@ -170,6 +171,7 @@ class _Problem:
         return all(math.isfinite(v) for v in values) and self.h00 > 0.0 and self.det > 0.0 and self.radius > 0.0
 
     def h_inv(self, v0: float, v1: float) -> tuple[float, float]:
+        """H^{-1} v (2 x 2, by the adjugate)."""
         return (self.h11 * v0 - self.h01 * v1) / self.det, (self.h00 * v1 - self.h01 * v0) / self.det
 
     def objective(self, y0: float, y1: float) -> float:
@@ -214,22 +216,31 @@ class _Problem:
             w1 = (a * y1 - b * y0) / det
             # Newton on 1/||y|| - 1/rho: d/dlambda (1/||y||) = y^T (H + lambda I)^{-1} y / ||y||^3.
             step = n2 * (n - rho) / (rho * (y0 * w0 + y1 * w1))
+            if abs(step) <= 4.0 * _EPS * lam:
+                break  # converged: the Newton step is below the rounding of lambda
             following = lam + step
             if not (lo < following < hi):
-                following = 0.5 * (lo + hi)
-            if abs(following - lam) <= 4.0 * _EPS * lam or hi - lo <= 4.0 * _EPS * hi:
+                following = 0.5 * (lo + hi)  # safeguard: bisect the bracket
+            if hi - lo <= 4.0 * _EPS * hi:
                 break
             lam = following
         return [(y0, y1, lam, {}, True)]
 
     def plane(self, k: int):
+        # Minimized along the line from its foot point p = a b / |a|^2 (not from -H^{-1} g, which can lie
+        # 1e8 away when H is small: the difference would cancel to ~1e-8).
         a0, a1 = self.a[k]
+        norm2 = a0 * a0 + a1 * a1
         if not (self.norm_a[k] > 0.0):
             return []
-        y0, y1 = self.h_inv(-self.g0, -self.g1)
-        v0, v1 = self.h_inv(a0, a1)
-        t = (a0 * y0 + a1 * y1 - self.b[k]) / (a0 * v0 + a1 * v1)
-        return [(y0 - t * v0, y1 - t * v1, 0.0, {k: t}, True)]
+        p0, p1 = a0 * self.b[k] / norm2, a1 * self.b[k] / norm2
+        d0, d1 = -a1, a0
+        r0, r1 = self.minus_gradient(p0, p1)
+        curvature = self.h00 * d0 * d0 + 2.0 * self.h01 * d0 * d1 + self.h11 * d1 * d1
+        s = (d0 * r0 + d1 * r1) / curvature
+        y0, y1 = p0 + s * d0, p1 + s * d1
+        r0, r1 = self.minus_gradient(y0, y1)
+        return [(y0, y1, 0.0, {k: (a0 * r0 + a1 * r1) / norm2}, True)]  # H y + g + w a = 0 along a
 
     def disk_plane(self, k: int):
         a0, a1 = self.a[k]

@@ -18,7 +18,7 @@
 //      1/||y(lambda)|| - 1/radius from lambda = 0 (increasing and concave:
 //      monotone from below), kept inside the bracket [0, ||g|| / radius] by
 //      bisection, at most kDiskNewtonMaxIterations steps;
-//   3. one half-plane k (k ascending): the minimizer on its line;
+//   3. one half-plane k (k ascending): the minimizer on its line (from its foot point);
 //   4. the disk and half-plane k (k ascending): the line-circle points, + then -;
 //   5. two half-planes k < m: their vertex (none for parallel lines).
 // The first candidate that is primal feasible (kDiskPrimalTolerance) and
@@ -215,9 +215,10 @@ class Problem {
       const double w1 = (a * y1 - b * y0) / det;
       // Newton on 1/||y|| - 1/rho: d/dlambda (1/||y||) = y'(H + lambda I)^{-1} y / ||y||^3.
       const double step = n2 * (n - rho) / (rho * (y0 * w0 + y1 * w1));
+      if (std::fabs(step) <= 4.0 * kEps * lam) break;  // converged: the step is below the rounding of lambda
       double following = lam + step;
-      if (!(lo < following && following < hi)) following = 0.5 * (lo + hi);
-      if (std::fabs(following - lam) <= 4.0 * kEps * lam || hi - lo <= 4.0 * kEps * hi) break;
+      if (!(lo < following && following < hi)) following = 0.5 * (lo + hi);  // safeguard: bisect the bracket
+      if (hi - lo <= 4.0 * kEps * hi) break;
       lam = following;
     }
     out[0] = point(y0, y1, lam, true);
@@ -225,16 +226,23 @@ class Problem {
   }
 
   int plane(int k, Point* out) const {
+    // Minimized along the line from its foot point p = a b / |a|^2 (not from -H^{-1} g, which can lie
+    // 1e8 away when H is small: the difference would cancel to ~1e-8).
     const double a0 = a0_[k], a1 = a1_[k];
+    const double norm2 = a0 * a0 + a1 * a1;
     if (!(norm_a_[k] > 0.0)) return 0;
-    double y0, y1, v0, v1;
-    h_inv(-g0_, -g1_, &y0, &y1);
-    h_inv(a0, a1, &v0, &v1);
-    const double t = (a0 * y0 + a1 * y1 - b_[k]) / (a0 * v0 + a1 * v1);
-    out[0] = point(y0 - t * v0, y1 - t * v1, 0.0, true);
+    const double p0 = a0 * b_[k] / norm2, p1 = a1 * b_[k] / norm2;
+    const double d0 = -a1, d1 = a0;
+    double r0, r1;
+    minus_gradient(p0, p1, &r0, &r1);
+    const double curvature = h00_ * d0 * d0 + 2.0 * h01_ * d0 * d1 + h11_ * d1 * d1;
+    const double s = (d0 * r0 + d1 * r1) / curvature;
+    const double y0 = p0 + s * d0, y1 = p1 + s * d1;
+    minus_gradient(y0, y1, &r0, &r1);
+    out[0] = point(y0, y1, 0.0, true);
     out[0].n_w = 1;
     out[0].w_index[0] = k;
-    out[0].w[0] = t;
+    out[0].w[0] = (a0 * r0 + a1 * r1) / norm2;  // H y + g + w a = 0 along a
     return 1;
   }
 
