@@ -7,15 +7,20 @@ recorded from the simulator, fault inputs, QP failures (max_iter = 1), the
 no-assist mode and a tilted R_des -- through the Python controller and the
 built binary and bounds every difference of torques and thrusts by 1e-8.
 
-Reference solver build: the Python controller runs in this process on the
-ProxSuite build its package selects for the CPU (AVX512 / AVX2 / portable);
-the onboard library is compiled portable (no FMA). The two builds stop
-their iterations at slightly different points (the rotor QP's collective
-thrust, curvature 2 lambda = 2e-6, differed by 2e-4 N before the polish), so
-agreement to 1e-8 rests on the solution polish of both implementations
-(`hopopt.hfa.polish.polish_qp`, `polish_qp` in hfa_runtime.cpp): each
-returns the exact optimum on the identified active set, a deterministic
-function of the QP data, which are bit-identical (generated code, no FMA).
+Two builds: the default one ("exact": the small exact solvers of
+runtime/hfa_disk_qp.hpp and hfa_small_qp.hpp) and the HFA_SOLVER=proxsuite
+one (the Python controller's own sequence: ProxSuite, the polish, the disk
+finish). The Python controller runs in this process on the ProxSuite build
+its package selects for the CPU (AVX512 / AVX2 / portable); the onboard
+library is compiled portable (no FMA). ProxSuite's iterates differ between
+its builds (the rotor QP's collective thrust, curvature 2 lambda = 2e-6,
+differed by 2e-4 N before the polish), so agreement to 1e-8 rests on exact
+QP solutions on every side -- the polish and the disk finish in Python and
+the proxsuite build, the exact solvers in the default build -- a
+deterministic function of the QP data, which are bit-identical (generated
+code, no FMA). The ProxSuite-specific runs (one iteration: failures and
+fallbacks; eps_abs = 1: the polish's corrections) use the proxsuite build;
+the two builds agree with each other to 1e-9 on the whole replay suite.
 """
 
 from __future__ import annotations
@@ -69,10 +74,19 @@ TIME_KEYS = ("wall_solve_time_us", "wall_stance_qp_time_us", "wall_propeller_qp_
 
 @pytest.fixture(scope="session")
 def onboard_build(tmp_path_factory, params) -> BuildResult:
+    """The default build (the exact QP solvers)."""
     folder = tmp_path_factory.mktemp("onboard")
     exported = export_onboard(params, folder)
     assert exported.functions == FUNCTION_NAMES
     return build_onboard(folder)
+
+
+@pytest.fixture(scope="session")
+def proxsuite_build(tmp_path_factory, params) -> BuildResult:
+    """The HFA_SOLVER=proxsuite build (ProxSuite + polish + disk finish)."""
+    folder = tmp_path_factory.mktemp("onboard_proxsuite")
+    export_onboard(params, folder)
+    return build_onboard(folder, solver="proxsuite")
 
 
 def _random_estimate(rng, leg, l0, stance: bool) -> StateEstimate:
@@ -252,25 +266,28 @@ def _compare(python_outputs, onboard_outputs, label):
 # --------------------------------------------------------------------------- #
 
 
-def test_onboard_step_matches_python_controller(onboard_build, params, random_events, cold_events, hop_events, fault_events):
-    """> 4000 ticks through HFAController (default ProxSuite build) and the built hfa_step: torques and thrusts within 1e-8."""
+def test_onboard_step_matches_python_controller(
+    onboard_build, proxsuite_build, params, random_events, cold_events, hop_events, fault_events
+):
+    """> 4000 ticks through HFAController (default ProxSuite build) and both built hfa_step: torques and thrusts within 1e-8."""
     runs = [
-        ({}, random_events),
-        ({}, cold_events),
-        ({}, hop_events),
-        ({}, fault_events),
-        # One iteration: most QPs fail -> fallbacks, cold restarts.
-        ({"max_iter": 1}, random_events[:400]),
-        ({"propellers_enabled": False}, hop_events[:500]),
-        ({"roll_pitch_des": (0.05, -0.03)}, random_events[400:800]),
+        (onboard_build, {}, random_events),
+        (onboard_build, {}, cold_events),
+        (onboard_build, {}, hop_events),
+        (onboard_build, {}, fault_events),
+        # One ProxSuite iteration: propeller QPs fail -> fallbacks, cold restarts (the stance stays exact).
+        (proxsuite_build, {"max_iter": 1}, random_events[:400]),
+        (onboard_build, {"propellers_enabled": False}, hop_events[:500]),
+        (onboard_build, {"roll_pitch_des": (0.05, -0.03)}, random_events[400:800]),
+        (proxsuite_build, {}, random_events[800:]),
     ]
     total, worst = 0, 0.0
     statuses, onboard_statuses = [], []
-    for options, events in runs:
+    for build, options, events in runs:
         python_outputs, python_warnings = _replay(HFAController(params, **options), events)
-        controller = OnboardHFAController(params, build_dir=onboard_build.out_dir, **options)
+        controller = OnboardHFAController(params, build_dir=build.out_dir, solver=build.solver, **options)
         onboard_outputs, onboard_warnings = _replay(controller, events)
-        label = f"run {options or 'default'}"
+        label = f"run {build.solver} {options or 'default'}"
         worst = max(worst, _compare(python_outputs, onboard_outputs, label))
         assert python_warnings == onboard_warnings  # one RuntimeWarning per controller on its first fault
         total += len(onboard_outputs)
@@ -287,7 +304,8 @@ def test_onboard_step_matches_python_controller(onboard_build, params, random_ev
     # (SKIPPED: zero vertical force only; a scaled vertical force is still allocated by the QP.)
     assert count("stance_qp_status", QPStatus.SOLVED) > 200 and count("stance_qp_status", QPStatus.SKIPPED) >= 1
     assert count("f_cz_scaled", 1) > 50
-    assert count("stance_qp_status", QPStatus.FAILED) > 10 and count("propeller_qp_status", QPStatus.FAILED) > 10
+    # The stance QP no longer fails with ProxSuite (the disk finish is exact without it): only the rotor QP does.
+    assert count("stance_qp_status", QPStatus.FAILED) == 0 and count("propeller_qp_status", QPStatus.FAILED) > 10
     assert count("propeller_qp_status", QPStatus.DISABLED) > 100
     for key in ("torque_bound_active", "friction_bound_active", "thrust_bound_active", "moment_saturated", "f_cz_scaled", "fallback"):
         assert count(key, 1) > 5, key
@@ -296,6 +314,25 @@ def test_onboard_step_matches_python_controller(onboard_build, params, random_ev
         "non-finite time", "non-finite state estimate", "non-finite command velocity",
         "non-finite leg kinematics", "non-finite intermediate result",
     }
+
+
+def test_exact_and_proxsuite_builds_agree_on_the_replay_suite(
+    onboard_build, proxsuite_build, params, random_events, cold_events, hop_events, fault_events
+):
+    """The default build's exact solvers against the ProxSuite + polish (+ disk finish) build: every output to 1e-9."""
+    assert OnboardHFA(onboard_build.library).solver == "exact" and OnboardHFA(proxsuite_build.library).solver == "proxsuite"
+    worst = 0.0
+    for options in ({}, {"propellers_enabled": False}):
+        for events in (random_events, cold_events, hop_events, fault_events):
+            exact, _ = _replay(OnboardHFAController(params, build_dir=onboard_build.out_dir, **options), events)
+            reference, _ = _replay(OnboardHFAController(params, build_dir=proxsuite_build.out_dir, solver="proxsuite", **options), events)
+            for (tau_a, t_a, d_a), (tau_b, t_b, d_b) in zip(exact, reference):
+                worst = max(worst, float(np.max(np.abs(tau_a - tau_b))), float(np.max(np.abs(t_a - t_b))))
+                for key in DISCRETE_KEYS:
+                    assert d_a[key] == d_b[key], key
+                for key in ("f_c_cmd", "tau_leg_alloc", "tau_res", "tau_rotor"):
+                    assert np.max(np.abs(d_a[key] - d_b[key])) <= 1e-9 * max(1.0, float(np.max(np.abs(d_b[key])))), key
+    assert worst <= 1e-9, worst
 
 
 def test_fault_ticks_send_the_safe_actuation(onboard_build, params, fault_events):
@@ -314,17 +351,18 @@ def test_fault_ticks_send_the_safe_actuation(onboard_build, params, fault_events
         assert any(np.abs(tau).max() > 0 for tau, _, d in outputs[-4:] if not d["fault"])
 
 
-def test_polished_twin_does_not_depend_on_the_solver_tolerance(onboard_build, params, cold_events):
-    """The twin at eps_abs = 1 (ProxSuite stops far from the optimum) against Python at the default 1e-9, 600 cold ticks.
+def test_polished_twin_does_not_depend_on_the_solver_tolerance(proxsuite_build, params, cold_events):
+    """The proxsuite twin at eps_abs = 1 (ProxSuite stops far from the optimum) against Python at the default 1e-9, 600 cold ticks.
 
     Without the polish the rotor QP's collective alone would be off by up to
     eps_abs / (2 lambda); polished, both give the exact optimum, so torques
     and thrusts agree to the same 1e-8. At this tolerance ProxSuite often
     misreads the active set, so this runs the polish's correction steps
-    (dropping wrong-signed rows, Goldfarb-Idnani additions) in C++.
+    (dropping wrong-signed rows, Goldfarb-Idnani additions) and the disk
+    finish's wrong-hint path in C++.
     """
     python = HFAController(params)
-    onboard = OnboardHFAController(params, build_dir=onboard_build.out_dir, eps_abs=1.0)
+    onboard = OnboardHFAController(params, build_dir=proxsuite_build.out_dir, solver="proxsuite", eps_abs=1.0)
     python_outputs, _ = _replay(python, cold_events)
     onboard_outputs, _ = _replay(onboard, cold_events)
     solved = sum(d["stance_qp_status"] == QPStatus.SOLVED for _, _, d in onboard_outputs)
@@ -332,16 +370,17 @@ def test_polished_twin_does_not_depend_on_the_solver_tolerance(onboard_build, pa
     assert _compare(python_outputs, onboard_outputs, "eps_abs 1 vs 1e-9") <= TOLERANCE
 
 
-def test_polish_constants_are_the_python_ones(onboard_build):
-    """hfa_runtime.cpp's polish tolerances are hopopt.hfa.allocation's."""
-    source = (onboard_build.out_dir / "hfa_runtime.cpp").read_text()
+def test_polish_constants_are_the_python_ones(proxsuite_build):
+    """hfa_proxsuite_qp.hpp's polish tolerances and hfa_small_qp.hpp's are hopopt.hfa.allocation's."""
+    source = (proxsuite_build.out_dir / "hfa_proxsuite_qp.hpp").read_text()
+    small = (proxsuite_build.out_dir / "hfa_small_qp.hpp").read_text()
 
-    def constant(name):
-        return float(re.search(rf"constexpr double {name} = (\S+);", source).group(1))
+    def constant(name, text=source):
+        return float(re.search(rf"constexpr double {name} = (\S+);", text).group(1))
 
-    assert constant("kPolishPrimalTolerance") == POLISH_PRIMAL_TOLERANCE
-    assert constant("kPolishDualTolerance") == POLISH_DUAL_TOLERANCE
-    assert constant("kPolishIndependenceTolerance") == POLISH_INDEPENDENCE_TOLERANCE
+    assert constant("kPolishPrimalTolerance") == POLISH_PRIMAL_TOLERANCE == constant("kSmallPrimalTolerance", small)
+    assert constant("kPolishDualTolerance") == POLISH_DUAL_TOLERANCE == constant("kSmallDualTolerance", small)
+    assert constant("kPolishIndependenceTolerance") == POLISH_INDEPENDENCE_TOLERANCE == constant("kSmallIndependenceTolerance", small)
     assert constant("kInfeasibilityTolerance") == INFEASIBILITY_TOLERANCE
 
 
@@ -361,36 +400,41 @@ def test_time_going_backwards_raises_like_python(onboard_build, params, random_e
 # --------------------------------------------------------------------------- #
 
 
-def test_no_heap_allocation_after_init(onboard_build, tmp_path, random_events, hop_events, fault_events):
+@pytest.mark.parametrize("solver", ["exact", "proxsuite"])
+def test_no_heap_allocation_after_init(request, solver, tmp_path, random_events, hop_events, fault_events):
     """hfa_replay counts every malloc/calloc/realloc/aligned_alloc/posix_memalign/operator new during hfa_step/hfa_reset."""
+    build = request.getfixturevalue("onboard_build" if solver == "exact" else "proxsuite_build")
     records = [inputs_record(*event[1:]) for event in random_events + hop_events + fault_events if event[0] == "step"]
     for k, record in enumerate(records):  # one increasing clock over the concatenated sequences
         record.t = 0.002 * (k + 1) if math.isfinite(record.t) else record.t
     source = tmp_path / "inputs.bin"
     write_inputs_file(source, records)
-    # --eps-abs 1: ProxSuite stops early and the polish takes its correction steps.
+    # --eps-abs 1: ProxSuite stops early and the polish takes its correction steps (proxsuite build).
     for extra in ([], ["--reset-every", "97"], ["--max-iter", "1"], ["--eps-abs", "1.0"], ["--no-propellers"]):
         target = tmp_path / "outputs.bin"
-        result = subprocess.run([str(onboard_build.replay), str(source), str(target), *extra], capture_output=True, text=True)
+        result = subprocess.run([str(build.replay), str(source), str(target), *extra], capture_output=True, text=True)
         assert result.returncode == 0, result.stderr
         stats = dict(item.split("=") for item in result.stdout.split())
         assert int(stats["steps"]) == len(records)
-        assert int(stats["init_allocations"]) > 0  # the counters see ProxSuite's allocations at init
+        assert int(stats["init_allocations"]) > 0  # the counters see the workspace's allocations at init
         assert int(stats["step_allocations"]) == 0, (extra, result.stdout)
         assert int(stats["errors"]) == 0
         outputs = read_outputs_file(target)
         assert all(o.heap_allocations == 0 for o in outputs)
     # The standalone driver computes what the library computes (same objects, no Python in between).
-    library = OnboardHFA(onboard_build.library, propellers_enabled=False)
+    library = OnboardHFA(build.library, propellers_enabled=False)
     library.reset(records[0])
     for record, replayed in zip(records, outputs):
         _, out = library.step(record)
         assert out.tau_m[:] == replayed.tau_m[:] and out.thrusts[:] == replayed.thrusts[:]
         assert out.stance_qp_iterations == replayed.stance_qp_iterations
-    # ProxSuite's solver temporaries went to the arena: used, released after each step, never overflowed.
     stats = library.memory_stats()
-    assert 0 < stats.arena_high_water_bytes < stats.arena_capacity_bytes
     assert stats.arena_in_use_bytes == 0 and stats.heap_fallbacks == 0
+    if solver == "proxsuite":
+        # ProxSuite's solver temporaries went to the arena: used, released after each step, never overflowed.
+        assert 0 < stats.arena_high_water_bytes < stats.arena_capacity_bytes
+    else:
+        assert stats.arena_high_water_bytes == 0  # the exact solvers make no temporaries at all
 
 
 # --------------------------------------------------------------------------- #
@@ -422,6 +466,13 @@ def test_constructor_rejects_bad_arguments(onboard_build, params):
         OnboardHFAController(params, build_dir=folder, eps_abs=-1.0)
     with pytest.raises(ValueError, match="max_iter"):
         OnboardHFAController(params, build_dir=folder, max_iter=0)
+    with pytest.raises(ValueError, match="solver must be one of 'exact', 'proxsuite'"):
+        OnboardHFAController(params, build_dir=folder, solver="osqp")
+    # A folder built with the other solver is refused, naming both.
+    with pytest.raises(ValueError, match="solver='exact', not 'proxsuite'"):
+        OnboardHFAController(params, build_dir=folder, solver="proxsuite")
+    with pytest.raises(ValueError, match="solver must be one of"):
+        build_onboard(folder, solver="fast")
     controller = OnboardHFAController(params, build_dir=folder)
     with pytest.raises(TypeError, match="estimate"):
         controller.step(0.0, "estimate", Command())
@@ -455,10 +506,11 @@ def test_exported_constants_are_the_parameters(onboard_build, params):
     assert constant("HFA_H_DES_DEFAULT") == params.hfa.h_des
     assert constant("HFA_STANCE_N_IN") == params.hfa.friction_polygon_sides + 3
     assert constant("HFA_EPS_ABS_DEFAULT") == EPS_ABS
+    assert constant("HFA_MU") == limits.mu
     # build.sh is what build_onboard ran: its command lines are the reported commands (tools and arch flags aside).
     script = (onboard_build.out_dir / "build.sh").read_text()
     lines = [shlex.split(line) for line in script.splitlines() if line.strip().startswith(("$", "mv "))]
-    assert [[w for w in words[1:] if w != "$HFA_ARCH_FLAGS"] for words in lines] == [
+    assert [[w for w in words[1:] if w not in ("$HFA_ARCH_FLAGS", "$HFA_SOLVER_FLAGS")] for words in lines] == [
         shlex.split(command)[1:] for command in onboard_build.commands
     ]
     assert "-std=c++17" in script and "-ffp-contract=off" in script and "--redefine-sym malloc=hfa_rt_malloc" in script
