@@ -78,13 +78,19 @@ PROPERTY = settings(
 
 @pytest.fixture(scope="module")
 def library(params):
-    """The built onboard library (the per-user cache of OnboardHFAController; compiled on first use)."""
+    """The built onboard library, default build: the exact QP solvers (the per-user cache of OnboardHFAController)."""
     return OnboardHFAController(params).library_path
 
 
 @pytest.fixture(scope="module")
 def harness(library, tmp_path_factory):
     return build_harness(library, tmp_path_factory.mktemp("fuzz"))
+
+
+@pytest.fixture(scope="module")
+def proxsuite_harness(params, tmp_path_factory):
+    """The harness against the HFA_SOLVER=proxsuite build (ProxSuite + polish + disk finish; cached beside the default)."""
+    return build_harness(OnboardHFAController(params, solver="proxsuite").library_path, tmp_path_factory.mktemp("fuzz_proxsuite"))
 
 
 def _zero_violations(counts):
@@ -133,16 +139,25 @@ def test_onboard_fuzz_million_vectors(harness, params):
     assert counts["ambiguous"] < 10  # assembly within rounding of the singular boundary: essentially never
 
 
-@pytest.mark.parametrize("options", [{"propellers_enabled": False}, {"max_iter": 1}], ids=["no-assist", "max-iter-1"])
-def test_onboard_fuzz_other_modes(harness, params, options):
-    """No-assist mode (thrusts 0) and one ProxSuite iteration (QP failures, fallbacks): the same contract."""
+@pytest.mark.parametrize(
+    "solver, options",
+    [("exact", {"propellers_enabled": False}), ("proxsuite", {}), ("proxsuite", {"max_iter": 1})],
+    ids=["no-assist", "proxsuite", "proxsuite-max-iter-1"],
+)
+def test_onboard_fuzz_other_modes(request, params, solver, options):
+    """No-assist mode (thrusts 0), the proxsuite build, and it at one ProxSuite iteration (rotor QP failures, fallbacks): the same contract."""
+    harness = request.getfixturevalue("harness" if solver == "exact" else "proxsuite_harness")
     counts = run_harness(harness, params, count=100_000, seed=2, **options)
     _zero_violations(counts)
+    assert counts["heap_fallbacks"] == 0
     if options.get("propellers_enabled") is False:
         assert counts["propeller_qp"]["disabled"] > 50_000 and counts["max_thrust"] == 0.0
-    else:
+    elif options.get("max_iter") == 1:
+        # The stance force does not depend on ProxSuite (the disk finish is exact without it); the rotor QP falls back.
         assert counts["fallbacks"] > 1000
-        assert counts["stance_qp"]["failed"] > 100 and counts["propeller_qp"]["failed"] > 1000
+        assert counts["stance_qp"]["failed"] == 0 and counts["propeller_qp"]["failed"] > 1000
+    else:
+        assert counts["stance_qp"]["solved"] > 10_000 and counts["propeller_qp"]["solved"] > 50_000
 
 
 def test_harness_is_deterministic_by_seed(harness, params):
@@ -559,3 +574,4 @@ def test_harness_prints_one_json_object(harness, library, params):
     counts = json.loads(result.stdout)
     assert counts["harness"] == "hfa_fuzz" and counts["vectors"] == 100
     assert counts["fingerprint"] == OnboardHFA(library).fingerprint
+    assert counts["solver"] == OnboardHFA(library).solver == "exact"

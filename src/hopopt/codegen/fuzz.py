@@ -50,8 +50,10 @@ writes them as JSON.
 
 Besides the contract the harness reports (never as a violation: wall time
 is the machine's) the step time (mean, max, ticks above `--slow-us`,
-default 2000 us = one control period) and the ProxSuite iterations per tick
-and class (deterministic).
+default 2000 us = one control period) and the QP iterations per tick and
+class (deterministic; ProxSuite's in a `solver="proxsuite"` build, the exact
+solvers' candidate active sets in the default one). The QP-level comparison
+of the two solver builds is `hopopt.codegen.qp_fuzz`.
 """
 
 from __future__ import annotations

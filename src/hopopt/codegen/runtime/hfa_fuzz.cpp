@@ -57,8 +57,10 @@
 //
 // Also reported, never counted as a violation: the wall time of hfa_step
 // (mean, max, ticks slower than --slow-us, default 2000 us = one control
-// period; --dump-slow writes the first slow tick's sequence) and the
-// ProxSuite iterations per tick and class (deterministic for a seed).
+// period; --dump-slow writes the first slow tick's sequence) and the QP
+// iterations per tick and class (ProxSuite's in an HFA_SOLVER=proxsuite
+// build, the exact solvers' candidate active sets in the default one;
+// deterministic for a seed), and the library's solver ("solver").
 //
 // --corrupt makes the checker see wrong data on purpose (tests of the
 // harness itself): nan-output writes NaN into tau_m[0] of every 10th tick
@@ -770,8 +772,8 @@ int main(int argc, char** argv) {
   long total = 0;
   for (long x : s.violations) total += x;
   std::FILE* f = stdout;
-  std::fprintf(f, "{\"harness\": \"hfa_fuzz\", \"fingerprint\": \"%s\", \"seed\": %" PRIu64 ", \"vectors\": %ld, ",
-               hfa_fingerprint(), c.seed, c.count);
+  std::fprintf(f, "{\"harness\": \"hfa_fuzz\", \"fingerprint\": \"%s\", \"solver\": \"%s\", \"seed\": %" PRIu64 ", \"vectors\": %ld, ",
+               hfa_fingerprint(), hfa_solver(), c.seed, c.count);
   std::fprintf(f, "\"sequence_length\": %d, \"resets\": %ld, \"steps\": %ld, \"propellers_enabled\": %s, ", c.sequence_length,
                s.resets, s.steps, c.propellers ? "true" : "false");
   std::fprintf(f, "\"limits\": {\"tau_max\": %.17g, \"t_max\": %.17g, \"T_max\": %.17g, \"t_base\": %.17g}, ", c.tau_max, c.t_max,
