@@ -10,11 +10,18 @@ with the warm starts a real run sees.
 Measured (wall clock, `time.perf_counter`):
 
 * `python_step_us`: one `HFAController.step()` call, as the simulator sees it;
-* `stance_qp_us`: ProxSuite update + solve of the stance QP, ticks where it ran;
+* `stance_qp_us`: ProxSuite update + solve + polish + disk finish of the stance QP, ticks where it ran;
 * `propeller_qp_us`: the same for the propeller QP;
 * `onboard_step_us`: the generated C/C++ `hfa_step` (`hopopt.codegen`) on
-  the same trace, timed inside the library (steady_clock around the whole
-  step, as `wall_step_time_us` reports it) while called through ctypes;
+  the same trace, default build (the exact small QP solvers,
+  `runtime/hfa_disk_qp.hpp` and `hfa_small_qp.hpp`), timed inside the
+  library (steady_clock around the whole step, as `wall_step_time_us`
+  reports it) while called through ctypes;
+* `onboard_proxsuite_step_us`: the same for the `HFA_SOLVER=proxsuite` build
+  (ProxSuite + polish + disk finish, the Python controller's sequence),
+  measured in the same run right after the default build
+  (`onboard_proxsuite_replay_step_us`, extra: by the C++ driver; the ratio of
+  the medians is `meta.onboard_speedup_vs_proxsuite`);
 * `onboard_replay_step_us` (extra): the same step timed by the standalone
   C++ driver `hfa_replay` (a plain C++ loop over the recorded inputs, no
   Python in between; 3 passes);
@@ -22,9 +29,10 @@ Measured (wall clock, `time.perf_counter`):
 * `onboard_stance_qp_us`, `onboard_propeller_qp_us` (extra): update + solve
   of each QP inside the onboard step, ticks where it ran.
 
-Each as `median` and `p99` (us). The onboard library is built on first use
-(about 30 s) into `--build-dir`, or the per-user cache of
-`hopopt.codegen.OnboardHFAController`. Usage:
+Each as `median` and `p99` (us). The onboard libraries are built on first
+use (a few seconds for the default build, about 30 s for the proxsuite one)
+into `--build-dir` (the proxsuite build into `DIR-proxsuite`), or the per-user
+cache of `hopopt.codegen.OnboardHFAController`. Usage:
 
     python benchmarks/hfa_step.py [--duration 20] [--json results.json] [--build-dir DIR] [--no-onboard]
 """
@@ -107,9 +115,9 @@ def _replay_stats(replay: Path, records, repeat: int = 3) -> dict:
     return {"median": float(values["median_us"]), "p99": float(values["p99_us"]), "n": int(values["steps"])}
 
 
-def run_onboard(params, trace, command, n_warm: int, build_dir) -> dict:
-    """Time the built hfa_step on the same trace (see the module docstring)."""
-    controller = OnboardHFAController(params, build_dir=build_dir)  # builds on first use
+def run_onboard(params, trace, command, n_warm: int, build_dir, solver: str = "exact") -> dict:
+    """Time the built hfa_step of the `solver` build on the same trace (see the module docstring)."""
+    controller = OnboardHFAController(params, build_dir=build_dir, solver=solver)  # builds on first use
     onboard = OnboardHFA(controller.library_path)
     records = [inputs_record(t, estimate, command) for t, estimate in trace]
     inside_us, call_us, stance_us, propeller_us = [], [], [], []
@@ -129,11 +137,11 @@ def run_onboard(params, trace, command, n_warm: int, build_dir) -> dict:
     replay_stats = _replay_stats(replay, records[n_warm:]) if replay.is_file() else {"median": None, "p99": None, "n": 0}
     memory = onboard.memory_stats()
     return {
-        "onboard_step_us": stats(inside_us),
-        "onboard_replay_step_us": replay_stats,
-        "onboard_call_us": stats(call_us),
-        "onboard_stance_qp_us": stats(stance_us),
-        "onboard_propeller_qp_us": stats(propeller_us),
+        "step_us": stats(inside_us),
+        "replay_step_us": replay_stats,
+        "call_us": stats(call_us),
+        "stance_qp_us": stats(stance_us),
+        "propeller_qp_us": stats(propeller_us),
         "library": str(controller.library_path),
         "arena_high_water_bytes": int(memory.arena_high_water_bytes),
         "heap_fallbacks": int(memory.heap_fallbacks),
@@ -165,18 +173,27 @@ def run(duration: float, warmup: float, onboard: bool = True, build_dir=None) ->
         if d["propeller_qp_status"] in (QPStatus.SOLVED, QPStatus.FAILED):
             propeller_qp_us.append(d["wall_propeller_qp_time_us"])
     stance_statuses = np.array(stance_statuses)
-    onboard_results = run_onboard(params, trace, command, n_warm, build_dir) if onboard else {}
+    exact = run_onboard(params, trace, command, n_warm, build_dir) if onboard else {}
+    proxsuite_dir = None if build_dir is None else Path(f"{build_dir}-proxsuite")
+    reference = run_onboard(params, trace, command, n_warm, proxsuite_dir, "proxsuite") if onboard else {}
+    speedup = None
+    if exact and reference and exact["step_us"]["median"]:
+        speedup = reference["step_us"]["median"] / exact["step_us"]["median"]
     return {
         "python_step_us": stats(step_us),
         "python_step_stance_us": stats(stance_step_us),
         "python_step_flight_us": stats(flight_step_us),
         "stance_qp_us": stats(stance_qp_us),
         "propeller_qp_us": stats(propeller_qp_us),
-        "onboard_step_us": onboard_results.get("onboard_step_us"),
-        "onboard_replay_step_us": onboard_results.get("onboard_replay_step_us"),
-        "onboard_call_us": onboard_results.get("onboard_call_us"),
-        "onboard_stance_qp_us": onboard_results.get("onboard_stance_qp_us"),
-        "onboard_propeller_qp_us": onboard_results.get("onboard_propeller_qp_us"),
+        "onboard_step_us": exact.get("step_us"),
+        "onboard_replay_step_us": exact.get("replay_step_us"),
+        "onboard_call_us": exact.get("call_us"),
+        "onboard_stance_qp_us": exact.get("stance_qp_us"),
+        "onboard_propeller_qp_us": exact.get("propeller_qp_us"),
+        "onboard_proxsuite_step_us": reference.get("step_us"),
+        "onboard_proxsuite_replay_step_us": reference.get("replay_step_us"),
+        "onboard_proxsuite_stance_qp_us": reference.get("stance_qp_us"),
+        "onboard_proxsuite_propeller_qp_us": reference.get("propeller_qp_us"),
         "meta": {
             "ticks": len(step_us),
             "stance_ticks": int(stance_statuses.size),
@@ -186,11 +203,16 @@ def run(duration: float, warmup: float, onboard: bool = True, build_dir=None) ->
             "cpu_count": os.cpu_count(),
             "python": platform.python_version(),
             "target_python_step_median_us": 250.0,
-            "target_onboard_step_median_us": 30.0,
-            "target_onboard_step_p99_us": 80.0,
-            "onboard_library": onboard_results.get("library"),
-            "onboard_arena_high_water_bytes": onboard_results.get("arena_high_water_bytes"),
-            "onboard_heap_fallbacks": onboard_results.get("heap_fallbacks"),
+            "target_onboard_step_median_us": 2.0,
+            "target_onboard_step_p99_us": 6.0,
+            "target_onboard_speedup_vs_proxsuite": 3.0,
+            "onboard_speedup_vs_proxsuite": speedup,
+            "onboard_library": exact.get("library"),
+            "onboard_arena_high_water_bytes": exact.get("arena_high_water_bytes"),
+            "onboard_heap_fallbacks": exact.get("heap_fallbacks"),
+            "onboard_proxsuite_library": reference.get("library"),
+            "onboard_proxsuite_arena_high_water_bytes": reference.get("arena_high_water_bytes"),
+            "onboard_proxsuite_heap_fallbacks": reference.get("heap_fallbacks"),
             "control_period_us": 1e6 / params.hfa.rate_hz,
         },
     }
@@ -227,6 +249,10 @@ def main(argv=None) -> int:
         ("onboard ctypes call", results["onboard_call_us"]),
         ("onboard stance QP", results["onboard_stance_qp_us"]),
         ("onboard propeller QP", results["onboard_propeller_qp_us"]),
+        ("proxsuite build step", results["onboard_proxsuite_step_us"]),
+        ("proxsuite build (driver)", results["onboard_proxsuite_replay_step_us"]),
+        ("proxsuite build stance QP", results["onboard_proxsuite_stance_qp_us"]),
+        ("proxsuite build prop. QP", results["onboard_proxsuite_propeller_qp_us"]),
     ]
     for name, row in onboard_rows:
         if row is None or row["median"] is None:
@@ -235,10 +261,13 @@ def main(argv=None) -> int:
             print(f"{name:<28}{row['median']:>12.1f}{row['p99']:>12.1f}{row['n']:>8}")
     meta = results["meta"]
     print(f"stance ticks with a solved QP: {meta['stance_qp_solved_fraction']:.2f}; {meta['cpu_count']} CPUs, {meta['machine']}, Python {meta['python']}")
+    if meta["onboard_speedup_vs_proxsuite"] is not None:
+        print(f"onboard step: {meta['onboard_speedup_vs_proxsuite']:.1f}x faster than the proxsuite build (medians; target >= 3x)")
     if args.json is not None:
         keys = (
             "python_step_us", "stance_qp_us", "propeller_qp_us", "onboard_step_us",
             "onboard_replay_step_us", "onboard_call_us", "onboard_stance_qp_us", "onboard_propeller_qp_us",
+            "onboard_proxsuite_step_us", "onboard_proxsuite_replay_step_us",
         )
         public = {key: results[key] for key in keys}
         public = {k: (None if v is None else {"median": v["median"], "p99": v["p99"]}) for k, v in public.items()}

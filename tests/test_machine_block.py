@@ -271,7 +271,8 @@ def test_hfa_step_json_carries_the_block(small_block, tmp_path, capsys, script_e
     out = tmp_path / "hfa_step.json"
     assert scope["main"](["--duration", "0.1", "--warmup", "0", "--no-onboard", "--json", str(out)]) == 0
     keys = {"python_step_us", "stance_qp_us", "propeller_qp_us", "onboard_step_us", "onboard_replay_step_us",
-            "onboard_call_us", "onboard_stance_qp_us", "onboard_propeller_qp_us", "meta"}  # fmt: skip
+            "onboard_call_us", "onboard_stance_qp_us", "onboard_propeller_qp_us", "onboard_proxsuite_step_us",
+            "onboard_proxsuite_replay_step_us", "meta"}  # fmt: skip
     data = _check_output(out, keys, small_block, capsys.readouterr().out)
     assert data["meta"]["machine"] == small_block["arch"]  # the old meta keys are unchanged
 

@@ -167,7 +167,7 @@ def _codegen(args) -> int:
         from hopopt.codegen.mpc_export import codegen_mpc_main
 
         return codegen_mpc_main(args.out, build=not args.no_build, params=load(args.config))
-    return codegen_main(args.out, build=not args.no_build, params=load(args.config))
+    return codegen_main(args.out, build=not args.no_build, params=load(args.config), solver=args.solver)
 
 
 DESCRIPTION = """\
@@ -324,6 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_gen.add_argument("--out", default=None, metavar="DIR",
                        help="output folder, made if missing in an existing folder (default: ./hfa_onboard, ./mpc_onboard)")
     p_gen.add_argument("--no-build", action="store_true", help="only write the sources and print the build commands")
+    p_gen.add_argument("--solver", default="exact", choices=("exact", "proxsuite"),
+                       help="HFA QP solvers: exact (default, the small exact solvers) or proxsuite (ProxSuite + polish)")
     p_gen.add_argument("--config", default=None, metavar="FILE", help="parameter TOML file (default: the packaged pro_omega2.toml)")
     p_gen.set_defaults(func=_codegen)
 

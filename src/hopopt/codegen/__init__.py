@@ -37,6 +37,7 @@ from hopopt.codegen.build import (
     build_onboard,
     find_include_dirs,
 )
+from hopopt.codegen.bundle import SOLVERS, check_solver
 from hopopt.codegen.export import FUNCTION_NAMES, ExportResult, export_onboard, fingerprint
 from hopopt.codegen.onboard import (
     HFAInputs,
@@ -85,17 +86,20 @@ def _say(line: str) -> None:
     print(line, flush=True)  # each step announced before it starts, also into a pipe
 
 
-def codegen_main(out_dir, build: bool = True, params: Params | None = None) -> int:
-    """`hopopt codegen --out DIR`: export (and build) the self-contained onboard HFA folder `out_dir`.
+def codegen_main(out_dir, build: bool = True, params: Params | None = None, solver: str = "exact") -> int:
+    """`hopopt codegen --out DIR [--solver exact|proxsuite]`: export (and build) the self-contained onboard HFA folder `out_dir`.
 
     Prints a line to stdout (flushed) before each step -- generating the C,
     copying the headers, each compile and link of build.sh -- then the files,
     the commands and the products. params: the parameter set (default: the
-    packaged one). Returns the exit code (0); a failing compile raises
-    BuildError with the compiler output.
+    packaged one); solver: the QP solvers built ("exact", the default, or
+    "proxsuite": build.sh's HFA_SOLVER; the folder itself is the same).
+    Returns the exit code (0); a failing compile raises BuildError with the
+    compiler output.
     """
     if not isinstance(build, bool):
         raise TypeError(f"build must be a bool (got {type(build).__name__})")
+    check_solver(solver)
     params = load() if params is None else params
     _say(f"exporting the HFA controller for {Path(params.source_path).name} to {out_dir}")
     exported = export_onboard(params, out_dir, verbose=True)
@@ -108,8 +112,9 @@ def codegen_main(out_dir, build: bool = True, params: Params | None = None) -> i
     )
     _say(f"folder size {exported.n_bytes / 1e6:.1f} MB; it builds without Python: sh build.sh, or cmake (see README.md)")
     if build:
-        _say(f"building {LIBRARY_NAME} and {REPLAY_NAME} in {exported.out_dir} with build.sh (about 30 s) ...")
-        result = build_onboard(exported.out_dir, verbose=True)
+        duration = "about 30 s" if solver == "proxsuite" else "a few seconds"
+        _say(f"building {LIBRARY_NAME} and {REPLAY_NAME} in {exported.out_dir} with build.sh, HFA_SOLVER={solver} ({duration}) ...")
+        result = build_onboard(exported.out_dir, verbose=True, solver=solver)
         _say(f"built in {result.elapsed_s:.1f} s; the commands (from {result.out_dir / 'build.sh'}):")
         for command in result.commands:
             _say(f"  {command}")
@@ -117,7 +122,7 @@ def codegen_main(out_dir, build: bool = True, params: Params | None = None) -> i
         if result.replay is not None:
             _say(f"replay driver: {result.replay}")
     else:
-        _say(f"to build, run `sh build.sh` in {exported.out_dir} (no Python needed); its commands:")
-        for command in build_commands(exported.out_dir):
+        _say(f"to build, run `HFA_SOLVER={solver} sh build.sh` in {exported.out_dir} (no Python needed); its commands:")
+        for command in build_commands(exported.out_dir, solver=solver):
             _say(f"  {command}")
     return 0

@@ -15,8 +15,8 @@
   `$XDG_CACHE_HOME/hopopt`, else `~/.cache/hopopt`, then `codegen/<fingerprint>`),
   so the first construction compiles (a few seconds for the default exact
   solvers, a few tens with `solver="proxsuite"`; saying so in one line to
-  stderr: "compiling the onboard HFA library (... first use, cached in
-  PATH) ...") and later ones load at once, silently. The proxsuite build is
+  stderr: "compiling the onboard HFA library (first use, cached in PATH)
+  ...") and later ones load at once, silently. The proxsuite build is
   cached beside the default one (`<fingerprint>-proxsuite`). The cached
   folder is a complete exported folder (`hopopt codegen` output, with
   `hfa_replay`).
@@ -408,7 +408,8 @@ def _ensure_library(params: Params, build_dir, solver: str = DEFAULT_SOLVER) -> 
         folder = Path(build_dir)
         library = folder / LIBRARY_NAME
         if not library.is_file():
-            _announce(f"compiling the onboard HFA library ({solver} QP solvers) into {folder} (no {LIBRARY_NAME} there yet) ...")
+            which = "" if solver == DEFAULT_SOLVER else f" (HFA_SOLVER={solver})"
+            _announce(f"compiling the onboard HFA library{which} into {folder} (no {LIBRARY_NAME} there yet) ...")
             export_onboard(params, folder)
             build_onboard(folder, solver=solver)
         found, found_solver = _library_identity(library)
@@ -430,7 +431,8 @@ def _ensure_library(params: Params, build_dir, solver: str = DEFAULT_SOLVER) -> 
         # Build beside the final folder and rename it into place, so concurrent
         # first runs never load a half-written library.
         folder.parent.mkdir(parents=True, exist_ok=True)
-        _announce(f"compiling the onboard HFA library ({solver} QP solvers; first use, cached in {folder}) ...")
+        which = "" if solver == DEFAULT_SOLVER else f"HFA_SOLVER={solver}; "
+        _announce(f"compiling the onboard HFA library ({which}first use, cached in {folder}) ...")
         staging = Path(tempfile.mkdtemp(prefix=f"{expected[:12]}.", dir=folder.parent))
         try:
             export_onboard(params, staging)
