@@ -52,6 +52,8 @@ def test_exact_solvers_equal_the_proxsuite_reference_on_1e5_cases(counts):
 def test_every_branch_of_both_exact_solvers_is_taken(counts):
     assert all(n > 100 for n in counts["disk_branches"].values()), counts["disk_branches"]
     assert all(n > 100 for n in counts["small_working_set_sizes"]), counts["small_working_set_sizes"]
+    # The small solver's two stages: the walk from the (here mostly wrong) warm set, the enumeration after it.
+    assert counts["small_stages"]["walk"] > 1000 and counts["small_stages"]["enumeration"] > 1000, counts["small_stages"]
     assert counts["stance"]["unverified"] > 0  # tangent lines: the least-objective fallback
     assert counts["stance"]["infeasible"] > 0 and counts["propeller"]["infeasible"] > 0
 
@@ -59,7 +61,7 @@ def test_every_branch_of_both_exact_solvers_is_taken(counts):
 def test_work_stays_within_the_documented_bounds(counts):
     assert counts["disk_max_candidates"] <= counts["disk_candidate_bound"] == 36
     assert counts["disk_max_newton_iterations"] <= counts["disk_newton_bound"] == 128
-    assert counts["small_max_candidates"] <= counts["small_candidate_bound"] == 66
+    assert counts["small_max_candidates"] <= counts["small_candidate_bound"] == 8 + 65
 
 
 def test_harness_counts_a_corrupted_point(qp_harness):

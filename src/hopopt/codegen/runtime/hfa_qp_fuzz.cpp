@@ -35,7 +35,10 @@
 // solver solves but ProxSuite gives up on (max_iter, or a false
 // PRIMAL_INFEASIBLE on ill-conditioned data) is retried with ProxSuite's
 // infeasibility tests off and 100 times the iterations (counted:
-// reference_retried) before it counts as a disagreement. Reference cases whose polish
+// reference_retried) before it counts as a disagreement. The exact solvers
+// are warm-started as onboard, from the previous case's active set (an
+// unrelated case: mostly a wrong start, so the walk and the enumeration
+// after it both run). Reference cases whose polish
 // was rejected (ProxSuite's own point, good to eps_abs only) are counted and
 // not compared. Also counted: the branch of each exact result (interior,
 // disk, one plane, disk + plane, two planes, least-objective fallback,
@@ -304,10 +307,13 @@ int main(int argc, char** argv) {
   Rng rng(o.seed);
   Counts stance, propeller;
   // Branches of the exact results: disk (interior, disk, plane, disk_plane, planes), small (working-set size 0..3).
-  long long disk_branch[5] = {0, 0, 0, 0, 0}, small_size[4] = {0, 0, 0, 0};
+  long long disk_branch[5] = {0, 0, 0, 0, 0}, small_size[4] = {0, 0, 0, 0}, small_stage[3] = {0, 0, 0};
   long long disk_max_candidates = 0, disk_max_newton = 0, small_max_candidates = 0;
   const long long per_kind = o.count;
   hfa_proxsuite::DenseQP stance_qp(2, kNIn, 1e-9, o.max_iter), propeller_qp(3, 4, 1e-9, o.max_iter);
+  hfa_disk::ActiveSet disk_warm;
+  hfa_small::ActiveSet small_warm;
+  bool have_disk_warm = false, have_small_warm = false;
   for (long long n = 0; n < per_kind; ++n) {
     // ---- stance ----
     {
@@ -317,7 +323,11 @@ int main(int argc, char** argv) {
       ++stance.cases;
       ++stance.classes[cls];
       hfa_disk::Result exact;
-      hfa_disk::solve_disk_qp(c.H, c.g, c.C + kSides, kNIn, c.l + kSides, c.u + kSides, 3, HFA_MU, nullptr, &exact);
+      // Warm-started as onboard, from the previous case's active set (unrelated: mostly a wrong hint).
+      hfa_disk::solve_disk_qp(c.H, c.g, c.C + kSides, kNIn, c.l + kSides, c.u + kSides, 3, HFA_MU,
+                              have_disk_warm ? &disk_warm : nullptr, &exact);
+      have_disk_warm = exact.status == hfa_disk::kDiskSolved;
+      disk_warm = exact.active;
       if (exact.candidates > disk_max_candidates) disk_max_candidates = exact.candidates;
       if (exact.newton_iterations > disk_max_newton) disk_max_newton = exact.newton_iterations;
       // Reference: a cold ProxSuite solve (as after a reset), the polish, the disk finish with its hint.
@@ -378,7 +388,9 @@ int main(int argc, char** argv) {
       ++propeller.cases;
       ++propeller.classes[cls];
       hfa_small::Result exact;
-      hfa_small::solve_small_qp(3, 4, c.H, c.g, c.C, c.l, c.u, nullptr, &exact);
+      hfa_small::solve_small_qp(3, 4, c.H, c.g, c.C, c.l, c.u, have_small_warm ? &small_warm : nullptr, &exact);
+      have_small_warm = exact.status == hfa_small::kSmallSolved;
+      small_warm = exact.active;
       if (exact.candidates > small_max_candidates) small_max_candidates = exact.candidates;
       hfa_proxsuite::DenseQP& qp = propeller_qp;
       qp.reset();
@@ -406,6 +418,7 @@ int main(int argc, char** argv) {
         int size = 0;
         for (int i = 0; i < 4; ++i) size += exact.active.side[i] != 0;
         ++small_size[size];
+        ++small_stage[exact.stage];
       } else if (exact.status == hfa_small::kSmallInfeasible) {
         ++propeller.infeasible;
       } else {
@@ -438,6 +451,7 @@ int main(int argc, char** argv) {
       disk_branch[0], disk_branch[1], disk_branch[2], disk_branch[3], disk_branch[4]);
   std::printf("\"small_working_set_sizes\": [%lld, %lld, %lld, %lld],\n", small_size[0], small_size[1], small_size[2],
               small_size[3]);
+  std::printf("\"small_stages\": {\"walk\": %lld, \"enumeration\": %lld},\n", small_stage[1], small_stage[2]);
   std::printf(
       "\"disk_max_candidates\": %lld, \"disk_max_newton_iterations\": %lld, \"small_max_candidates\": %lld,\n"
       "\"disk_candidate_bound\": %d, \"disk_newton_bound\": %d, \"small_candidate_bound\": %d}\n",

@@ -9,29 +9,34 @@
 // QP with ProxSuite and hopopt.hfa.polish.polish_qp (the exact optimum on the
 // identified active set); this solver returns that optimum directly.
 //
-// Method: enumeration of the working sets W (each row inactive, at its
-// upper or at its lower bound, at most n rows, linearly independent by the
-// polish's Gram-Schmidt test, zero rows never): for each, the
-// equality-constrained QP  [H C_W'; C_W 0] [x; z_W] = [-g; b_W]  by Gaussian
-// elimination with partial pivoting (the polish's LU), then the KKT test:
-// every row within kSmallPrimalTolerance of its bounds and every multiplier
-// with the sign of its side (z_i >= 0 at an upper bound, <= 0 at a lower
-// one, to kSmallDualTolerance * max(1, ||g||_inf) per unit row norm: the
-// polish's tolerances). The first working set that passes is the optimum
-// (KKT conditions are sufficient for a convex QP; the optimum is unique as H
-// is positive definite). Order: the caller's warm set (the previous tick's)
-// first, then by size 0, 1, 2, 3, and within a size by the base-3 code of
-// the sides (row 0 the lowest digit; digit 1 upper, 2 lower). If round-off
-// lets no set pass (a degenerate optimum with a zero multiplier), the
-// primal-feasible candidate of least objective is returned (kkt_verified
-// false); if none is primal feasible the problem is infeasible
-// (kSmallInfeasible: the caller falls back to dt = 0, as on a ProxSuite
-// failure). H not positive definite (Cholesky fails) or non-finite data:
-// kSmallNotConvex.
+// Method, in two stages, each ending at the first working set W (rows at
+// their upper or lower bound) whose equality-constrained QP
+//   [H C_W'; C_W 0] [x; z_W] = [-g; b_W]
+// (Gaussian elimination with partial pivoting: the polish's LU) passes the
+// KKT test: every row within kSmallPrimalTolerance of its bounds and every
+// multiplier with the sign of its side (z_i >= 0 at an upper bound, <= 0 at
+// a lower one, to kSmallDualTolerance * max(1, ||g||_inf) per unit row norm:
+// the polish's tolerances). Such a W gives the optimum (KKT conditions are
+// sufficient for a convex QP; it is unique as H is positive definite).
+//  1. The walk: from the caller's warm set (the previous tick's) or the
+//     empty one, drop the most wrong-signed multiplier, else add the most
+//     violated row, at most kSmallWalkSteps KKT solves. One solve when the
+//     active set did not change since the last tick, a few when it did; it
+//     may cycle, hence the cap.
+//  2. The enumeration, if the walk found nothing: every admissible W (at
+//     most n rows, linearly independent by the polish's Gram-Schmidt test,
+//     zero rows never) by size 0, 1, 2, 3, within a size by the base-3 code
+//     of the sides (row 0 the lowest digit; digit 1 upper, 2 lower). If
+//     round-off lets no set pass (a degenerate optimum with a zero
+//     multiplier), the primal-feasible candidate of least objective is
+//     returned (kkt_verified false); if none is primal feasible the problem
+//     is infeasible (kSmallInfeasible: the caller falls back to dt = 0, as
+//     on a ProxSuite failure).
+// H not positive definite (Cholesky fails) or non-finite data: kSmallNotConvex.
 //
-// Work bound (real time): at most kSmallMaxCandidates = 1 + 65 working sets
-// for n = 3, m = 4 (1 + 4*2 + 6*4 + 4*8), each one (n + |W|) <= 6 square
-// solve (~100 flops) and m row checks. No heap, no exceptions: fixed-size
+// Work bound (real time): at most kSmallMaxCandidates = 8 + 65 KKT solves
+// for n = 3, m = 4 (the walk, then 1 + 4*2 + 6*4 + 4*8 working sets), each
+// one (n + |W|) <= 6 square solve (~100 flops) and m row checks. No heap, no exceptions: fixed-size
 // stack arrays of at most 6 x 7 doubles.
 #ifndef HOPOPT_HFA_SMALL_QP_HPP
 #define HOPOPT_HFA_SMALL_QP_HPP
@@ -48,7 +53,8 @@ constexpr double kSmallPrimalTolerance = 1e-12;
 constexpr double kSmallDualTolerance = 1e-12;
 constexpr double kSmallIndependenceTolerance = 1e-6;
 constexpr int kSmallMaxCodes = 81;  // 3^kSmallMaxRows
-constexpr int kSmallMaxCandidates = 1 + 1 + 4 * 2 + 6 * 4 + 4 * 8;
+constexpr int kSmallWalkSteps = 8;  // stage 1: KKT solves of the active-set walk
+constexpr int kSmallMaxCandidates = kSmallWalkSteps + 1 + 4 * 2 + 6 * 4 + 4 * 8;  // + stage 2: every working set
 
 constexpr int kSmallSolved = 0;
 constexpr int kSmallInfeasible = 1;
@@ -66,6 +72,7 @@ struct Result {
   ActiveSet active;
   bool kkt_verified = false;
   int candidates = 0;  // working sets whose KKT system was solved
+  int stage = 0;       // where the point came from: 1 the walk, 2 the enumeration (0: none)
   double objective = 0.0;
 };
 
@@ -221,6 +228,43 @@ class Problem {
     return true;
   }
 
+  // The working row with the most wrong-signed multiplier (per unit row norm), -1 when none is below -tol.
+  int worst_multiplier(const ActiveSet& w, const double* z) const {
+    int worst = -1;
+    double value = -dual_tolerance_;
+    for (int i = 0; i < m_; ++i) {
+      if (w.side[i] == 0) continue;
+      const double signed_norm = w.side[i] * z[i] * norms_[i];
+      if (signed_norm < value) {
+        value = signed_norm;
+        worst = i;
+      }
+    }
+    return worst;
+  }
+
+  // The most violated row off the working set and the side it breaks, -1 when all hold to the tolerance.
+  int worst_violation(const ActiveSet& w, const double* x, int* side) const {
+    int worst = -1;
+    double value = kSmallPrimalTolerance;
+    for (int i = 0; i < m_; ++i) {
+      if (w.side[i] != 0) continue;
+      double r = 0.0;
+      for (int j = 0; j < n_; ++j) r += C_[i][j] * x[j];
+      if (r - u_[i] > value) {
+        value = r - u_[i];
+        worst = i;
+        *side = 1;
+      }
+      if (l_[i] - r > value) {
+        value = l_[i] - r;
+        worst = i;
+        *side = -1;
+      }
+    }
+    return worst;
+  }
+
   bool dual_feasible(const ActiveSet& w, const double* z) const {
     for (int i = 0; i < m_; ++i) {
       if (w.side[i] != 0 && w.side[i] * z[i] * norms_[i] < -dual_tolerance_) return false;
@@ -264,12 +308,13 @@ inline ActiveSet decode(int code, int m, int* size) {
 }  // namespace detail
 
 // solve_small_qp: n <= 3 variables, m <= 4 rows; H (n x n) and C (m x n) column-major; warm (may be NULL): the
-// working set to try first. Fills *out; returns out->status.
+// walk's first working set (a wrong one costs steps, never the result). Fills *out; returns out->status.
 inline int solve_small_qp(int n, int m, const double* H, const double* g, const double* C, const double* l, const double* u,
                           const ActiveSet* warm, Result* out) {
   out->status = kSmallNotConvex;
   out->kkt_verified = false;
   out->candidates = 0;
+  out->stage = 0;
   out->objective = 0.0;
   for (int a = 0; a < kSmallMaxN; ++a) out->x[a] = 0.0;
   for (int i = 0; i < kSmallMaxRows; ++i) out->z[i] = 0.0;
@@ -277,22 +322,50 @@ inline int solve_small_qp(int n, int m, const double* H, const double* g, const 
   if (n < 1 || n > kSmallMaxN || m < 0 || m > kSmallMaxRows) return out->status;
   const detail::Problem problem(n, m, H, g, C, l, u);
   if (!problem.convex()) return out->status;
+  // Stage 1, the walk: from the warm set (else the empty one), drop the most wrong-signed multiplier or
+  // add the most violated row, at most kSmallWalkSteps KKT solves; a KKT point ends it (the optimum).
+  {
+    ActiveSet w = warm != nullptr ? *warm : ActiveSet();
+    for (int step = 0; step < kSmallWalkSteps; ++step) {
+      int row[kSmallMaxN], side[kSmallMaxN], k = 0;
+      if (!problem.rows(w, row, side, &k)) break;
+      double x[kSmallMaxN], z[kSmallMaxRows];
+      ++out->candidates;
+      if (!problem.equality_qp(row, side, k, x, z)) break;
+      const int drop = problem.worst_multiplier(w, z);
+      int add_side = 0;
+      const int add = drop < 0 ? problem.worst_violation(w, x, &add_side) : -1;
+      if (drop < 0 && add < 0) {
+        for (int a = 0; a < n; ++a) out->x[a] = x[a];
+        for (int i = 0; i < m; ++i) out->z[i] = z[i];
+        out->active = w;
+        out->kkt_verified = true;
+        out->stage = 1;
+        out->objective = problem.objective(x);
+        out->status = kSmallSolved;
+        return out->status;
+      }
+      if (drop >= 0) {
+        w.side[drop] = 0;
+      } else if (k < n) {
+        w.side[add] = add_side;
+      } else {
+        break;  // full working set and a violated row: leave it to the enumeration
+      }
+    }
+  }
+  // Stage 2, the enumeration (exact whatever the walk did).
   int codes = 1;
   for (int i = 0; i < m; ++i) codes *= 3;
   bool have_best = false;
   double best_value = 0.0, best_x[kSmallMaxN] = {}, best_z[kSmallMaxRows] = {};
   ActiveSet best_set;
-  // pass -1: the warm set; then working sets of size 0, 1, ..., n in code order.
-  for (int pass = warm != nullptr ? -1 : 0; pass <= n; ++pass) {
-    for (int code = 0; code < (pass < 0 ? 1 : codes); ++code) {
-      ActiveSet w;
-      if (pass < 0) {
-        w = *warm;
-      } else {
-        int size = 0;
-        w = detail::decode(code, m, &size);
-        if (size != pass) continue;
-      }
+  // Working sets of size 0, 1, ..., n in code order.
+  for (int pass = 0; pass <= n; ++pass) {
+    for (int code = 0; code < codes; ++code) {
+      int size = 0;
+      const ActiveSet w = detail::decode(code, m, &size);
+      if (size != pass) continue;
       int row[kSmallMaxN], side[kSmallMaxN], k = 0;
       if (!problem.rows(w, row, side, &k)) continue;
       double x[kSmallMaxN], z[kSmallMaxRows];
@@ -304,6 +377,7 @@ inline int solve_small_qp(int n, int m, const double* H, const double* g, const 
         for (int i = 0; i < m; ++i) out->z[i] = z[i];
         out->active = w;
         out->kkt_verified = true;
+        out->stage = 2;
         out->objective = problem.objective(x);
         out->status = kSmallSolved;
         return out->status;
@@ -326,6 +400,7 @@ inline int solve_small_qp(int n, int m, const double* H, const double* g, const 
   for (int i = 0; i < m; ++i) out->z[i] = best_z[i];
   out->active = best_set;
   out->objective = best_value;
+  out->stage = 2;
   out->status = kSmallSolved;
   return out->status;
 }
