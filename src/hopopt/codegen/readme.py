@@ -36,8 +36,8 @@ _FIELD = re.compile(r"^\s*(double|int|long long)\s+(\w+)(?:\[(\d+)\])?\s*;\s*(?:
 
 # Meaning of the members hfa_runtime.hpp leaves without a comment (the Python diagnostic of the same name).
 _UNCOMMENTED = {
-    "stance_qp_iterations": "ProxSuite iterations of the stance QP (0 when not run)",
-    "propeller_qp_iterations": "ProxSuite iterations of the propeller QP (0 when not run)",
+    "stance_qp_iterations": "stance QP work: candidate active sets (exact build) or ProxSuite iterations (proxsuite build); 0 when not run",
+    "propeller_qp_iterations": "propeller QP work: KKT solves (exact build) or ProxSuite iterations (proxsuite build); 0 when not run",
     "torque_bound_active": "1: a hip torque bound is active in the stance allocation",
     "friction_bound_active": "1: a friction-polygon row is active in the stance allocation",
     "thrust_bound_active": "1: a per-rotor thrust bound or the collective limit is active",
@@ -137,9 +137,15 @@ Robot with Hierarchical Force Allocation" (Sec. III: phase machine, vertical ene
 PD attitude moment, Raibert foot placement, leg-first stance force QP, residual propeller QP) as
 one C call per control tick ({rate:g} Hz, every {1000.0 / rate:g} ms). The numeric core is CasADi's
 generated C code of the very Functions the Python `hopopt.hfa.HFAController` evaluates, with the
-parameters baked in as constants; both QPs are solved with ProxSuite's dense solver and then
-polished on their active set exactly as in Python, so `hfa_step` matches the Python controller to
-rounding (differences of order 1e-12 N and N m in the tests, on x86-64 and aarch64). The full API text is at the top of `hfa_runtime.hpp`.
+parameters baked in as constants. The two QPs are solved, by default, by small exact solvers
+written for them: the stance QP on the exact friction disk ||f_xy|| <= mu f_cz with the torque
+half-planes (`hfa_disk_qp.hpp`) and the propeller QP with its box and collective rows
+(`hfa_small_qp.hpp`), active-set enumerations with a fixed worst-case work bound, no heap.
+`HFA_SOLVER=proxsuite sh build.sh` (CMake: `-DHFA_SOLVER=proxsuite`) builds the Python
+controller's own sequence instead (`hfa_proxsuite_qp.hpp`: ProxSuite's dense solver, the
+active-set polish, the disk finish); `hfa_solver()` names the build's. Either way `hfa_step`
+matches the Python controller to rounding (differences of order 1e-12 N and N m in the tests, on
+x86-64 and aarch64). The full API text is at the top of `hfa_runtime.hpp`.
 
 ## Files
 
@@ -148,7 +154,9 @@ rounding (differences of order 1e-12 N and N m in the tests, on x86-64 and aarch
 | `{GENERATED_NAME}.c`, `{GENERATED_NAME}.h` | CasADi C code of the HFA Functions (C99) |
 | `{CONFIG_NAME}` | constants of the parameter set (limits, defaults, sizes, fingerprint) |
 | `hfa_runtime.hpp` | the C API (valid C and C++) |
-| `hfa_runtime.cpp` | the runtime: glue, phase machine state, the ProxSuite QPs and their polish |
+| `hfa_runtime.cpp` | the runtime: glue, phase machine state, the two QPs |
+| `hfa_disk_qp.hpp`, `hfa_small_qp.hpp` | the exact QP solvers of the default build (stance: friction disk; propeller: box + collective) |
+| `hfa_proxsuite_qp.hpp` | the `HFA_SOLVER=proxsuite` path: ProxSuite dense QPs and the solution polish |
 | `hfa_arena.h`, `hfa_arena.cpp` | the preallocated arena that keeps `hfa_step` off the heap |
 | `hfa_replay.cpp` | test driver: replays recorded inputs (not needed onboard) |
 | `{BUILD_SCRIPT_NAME}`, `{CMAKE_NAME}`, `{TOOLCHAIN_NAME}` | the build (same flags in both) and a cross toolchain example |
@@ -161,6 +169,7 @@ rounding (differences of order 1e-12 N and N m in the tests, on x86-64 and aarch
     CROSS_COMPILE=aarch64-linux-gnu- sh {BUILD_SCRIPT_NAME}   # cross: aarch64-linux-gnu-gcc, -g++, -objcopy
     CXX=clang++ CC=clang sh {BUILD_SCRIPT_NAME}             # any tools ($CC, $CXX, $OBJCOPY)
     HFA_REPLAY=0 sh {BUILD_SCRIPT_NAME}                     # the library only
+    HFA_SOLVER=proxsuite sh {BUILD_SCRIPT_NAME}             # ProxSuite + polish instead of the exact QP solvers
     sh {BUILD_SCRIPT_NAME} clean
 
 or with CMake (3.13 or later):
@@ -179,8 +188,9 @@ depend); `-DNDEBUG` drops Eigen's and ProxSuite's debug asserts. `CFLAGS` / `CXX
 `HFA_ARCH_FLAGS` (CMake: `-DHFA_ARCH_FLAGS=...`) adds flags to every compile, e.g.
 `-march=native` (wider Eigen vectors, not portable). The objcopy step renames the allocation
 calls of `hfa_runtime.o` (those of the Eigen/ProxSuite code inlined into it) to the arena of
-`hfa_arena.h`, which serves ProxSuite's small temporaries inside `hfa_step`; keep it when you
-compile these sources into a firmware image, or give ProxSuite a real-time allocator. The replay
+`hfa_arena.h`, which serves ProxSuite's small temporaries inside `hfa_step` (proxsuite build; the
+exact solvers make none); keep it when you compile these sources into a firmware image, or give
+ProxSuite a real-time allocator. The replay
 driver's link counts allocations with GNU ld's `--wrap`.
 
 ## Calling it

@@ -3,6 +3,8 @@
 * `fsm`: stance/flight phase machine with the leg-length hysteresis;
 * `planner`: vertical energy push, SO(3) PD moment, Raibert foot placement;
 * `allocation`: stance leg QP, propeller residual QP, flight allocation (ProxSuite);
+* `disk`: the exact friction-disk solve of the stance QP (`solve_disk_qp`);
+* `polish`: the active-set polish of ProxSuite's solutions;
 * `controller`: `HFAController`, the `Controller` protocol over the above.
 
 `functions(params)` returns every CasADi Function an `HFAController` step

@@ -4,7 +4,8 @@ Implements `eq:stance_force_qp` (leg first), `eq:leg_mapping`,
 `tau_leg_alloc = r_c x f_c_cmd`, `eq:tau_residual` and `eq:prop_residual_lsq`,
 solved with ProxSuite dense QPs that each allocator allocates once and
 warm-starts, each solution then polished to the exact optimum
-(`polish_qp`, in `hopopt.hfa.polish`). All QP data (H, g, C, l, u in ProxSuite's form
+(`polish_qp`, in `hopopt.hfa.polish`), and the stance QP finished on the
+exact friction disk (`solve_disk_qp`, in `hopopt.hfa.disk`). All QP data (H, g, C, l, u in ProxSuite's form
 `min 1/2 x^T H x + g^T x  s.t.  l <= C x <= u`) and all post-processing come
 from named CasADi SX Functions, so the generated C code is the same math:
 

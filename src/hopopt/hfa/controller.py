@@ -67,12 +67,16 @@ the stance QP only if `solve_needed` (y = 0 if not run or failed),
 `hfa_flight_residual(tau_des, tau_m, R)` (tau_des plus the hip torques'
 reaction); then `hfa_propeller_qp_data(tau_res, R)`, the
 propeller QP (dt = 0 if failed) and `hfa_propeller_output(dt, R)`. QPs:
-ProxSuite dense, n = 2 / 3 variables, N + 3 / 4 inequality rows, eps_abs
-1e-9, eps_rel 0, warm start from the previous result (ProxSuite's own
-iterate), cold start (no initial guess) after a reset or a failure; every
-solved QP is then polished (`hfa.polish.polish_qp`: the exact optimum on
-the identified active set), and a rejected polish keeps ProxSuite's solution
-and sets `polish_failed`.
+ProxSuite dense, n = 2 / 3 variables, N + 3 / 4 inequality rows (the stance
+QP's polygon circumscribes the friction disk), eps_abs 1e-9, eps_rel 0, warm
+start from the previous result (ProxSuite's own iterate), cold start (no
+initial guess) after a reset or a failure; every solved QP is then polished
+(`hfa.polish.polish_qp`: the exact optimum on the identified active set), a
+rejected polish keeps ProxSuite's solution and sets `polish_failed`; the
+stance QP is then finished on the exact disk (`hfa.disk.solve_disk_qp`, the
+polished active set tried first). The twin's default build solves both QPs
+with its exact small solvers instead (`runtime/hfa_disk_qp.hpp`,
+`hfa_small_qp.hpp`), its `HFA_SOLVER=proxsuite` build as here.
 
 Diagnostics: a flat dict with the same keys in every tick (`DIAGNOSTIC_KEYS`):
 ints for phase, flags and statuses (`QPStatus` values), floats, (3,) arrays
