@@ -378,3 +378,23 @@ def test_first_use_compile_says_so_once_on_stderr(codegen_run):
     assert codegen_run.first_stdout == ""
     # Cached: nothing at all.
     assert codegen_run.second.stderr == "" and codegen_run.second.stdout == ""
+
+
+def test_build_selects_the_qp_solvers_and_refuses_unknown_ones(codegen_run, tmp_path):
+    """HFA_SOLVER of build.sh (exact by default, or proxsuite) and of CMake; an unknown name stops before any compile."""
+    folder = _copy_sources(codegen_run.out, tmp_path / "copy")
+    result = subprocess.run(["sh", "build.sh"], cwd=folder, env={"PATH": CLEAN_PATH, "HFA_SOLVER": "osqp"}, capture_output=True, text=True)
+    assert result.returncode == 2 and "HFA_SOLVER must be exact or proxsuite (got osqp)" in result.stderr
+    assert not any((folder / name).exists() for name in BUILD_OUTPUTS)
+    script = (folder / "build.sh").read_text()
+    assert 'HFA_SOLVER="${HFA_SOLVER:-exact}"' in script and "proxsuite) HFA_SOLVER_FLAGS=-DHFA_SOLVER_PROXSUITE=1" in script
+    cmake = (folder / "CMakeLists.txt").read_text()
+    assert 'set(HFA_SOLVER "exact" CACHE STRING' in cmake and "target_compile_definitions(hfa_runtime_raw PRIVATE HFA_SOLVER_PROXSUITE=1)" in cmake
+    if shutil.which("cmake", path=CLEAN_PATH) is not None:
+        configured = subprocess.run(
+            ["cmake", "-S", ".", "-B", "build-bad", "-DHFA_SOLVER=osqp"], cwd=folder, env={"PATH": CLEAN_PATH},
+            capture_output=True, text=True,
+        )
+        assert configured.returncode != 0 and "HFA_SOLVER must be exact or proxsuite (got osqp)" in configured.stderr
+    # The library hopopt codegen built (default) says which solvers it has.
+    assert OnboardHFA(codegen_run.out / LIBRARY_NAME).solver == "exact"
