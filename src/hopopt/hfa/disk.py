@@ -56,6 +56,10 @@ Policy for bad or degenerate problems (the same onboard):
   or a zero row whose bounds exclude 0): `status` INFEASIBLE, no point (the
   HFA never poses one: the vertical force is scaled until a known point is
   feasible; the caller falls back to f_xy = 0 pulled to that point);
+* f_cz ~ 0: `StanceAllocator` solves nothing below `ZERO_FORCE` (the disk is
+  a point, f_xy = 0); above it the scaled QP's H shrinks like f_cz (down to
+  ~1e-10 of g), the interior point lies far outside the disk, and the
+  secular Newton still converges to the circle (tested);
 * a zero row (G_j = 0) within its bounds constrains nothing and is never a
   candidate; parallel rows never form a vertex; a line tangent to the circle
   gives its one touching point (half-chord clamped to 0 within

@@ -17,7 +17,9 @@
 // so every call to those functions from the runtime's object files (including
 // the Eigen and ProxSuite header code inlined into them) lands in the
 // __wrap_* counters below; operator new is replaced for the same purpose.
-// init_allocations > 0 proves the counters see ProxSuite's allocations.
+// init_allocations > 0 proves the counters see hfa_init's allocations (the
+// workspace, the CasADi work arrays, the arena; and ProxSuite's in an
+// HFA_SOLVER=proxsuite build).
 
 #include <algorithm>
 #include <chrono>
