@@ -12,7 +12,9 @@
 // p99_us, max_us (wall time of hfa_step calls, steady_clock).
 //
 // Allocation counting: replay_support.hpp (link with the --wrap flags it
-// names). init_allocations > 0 proves the counters see ProxSuite's allocations.
+// names). init_allocations > 0 proves the counters see hfa_init's allocations
+// (the workspace, the CasADi work arrays, the arena; and ProxSuite's in an
+// HFA_SOLVER=proxsuite build).
 
 #include <algorithm>
 #include <chrono>
