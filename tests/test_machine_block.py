@@ -283,11 +283,15 @@ def test_mpc_solve_json_carries_the_block(small_block, tmp_path, capsys, script_
            "solves": 10, "solves_not_solved": 0, "tick_median_ms": 0.1, "tick_p99_ms": 0.2, "ticks_over_2ms": 0,
            "hold_tick_median_ms": 0.1, "hold_tick_p99_ms": 0.2, "ticks": 50, "iterations_median": 1.0, "fell": False,
            "simulated_s": 0.1}  # fmt: skip
-    scope["measure"] = lambda key, *args: dict(row)
+    samples = {"_solve_ms": [1.0], "_tick_ms": [0.1], "_hold_ms": [0.1], "_hold_compute_ms": [0.05]}  # pooled over runs
+    scope["measure"] = lambda key, *args: {**row, **{k: np.asarray(v) for k, v in samples.items()}}
     out = tmp_path / "mpc_solve.json"
-    assert scope["main"](["--only", "convex,nmpc_rti", "--json", str(out)]) == 0
+    assert scope["main"](["--only", "convex,nmpc_rti", "--repeats", "2", "--json", str(out)]) == 0
     data = _check_output(out, {"convex", "nmpc_rti"}, small_block, capsys.readouterr().out)
-    assert data["convex"] == row
+    # Two runs pooled: the quantiles of the pooled samples, the per-run medians beside, no private samples written.
+    assert data["convex"]["median_ms"] == 1.0 and data["convex"]["median_ms_runs"] == [1.0, 1.0]
+    assert data["convex"]["runs"] == 2 and data["convex"]["solves"] == 2 and data["convex"]["ticks"] == 2
+    assert not [k for k in data["convex"] if k.startswith("_")]
 
 
 def test_sim_speed_json_carries_the_block(small_block, tmp_path, capsys, script_env):
