@@ -94,7 +94,7 @@ def test_indoor_keeps_hopping_with_the_papers_hop_count_and_compression(params, 
     assert roll <= 15.8 + ATTITUDE_TOLERANCE_DEG and pitch <= 5.6 + ATTITUDE_TOLERANCE_DEG, (roll, pitch)
 
 
-@pytest.mark.xfail(strict=True, reason=NOT_REPRODUCED + ": indoor roll reaches +15.8 deg (paper's range [-15.8, +3.1])")
+@pytest.mark.xfail(strict=True, reason=NOT_REPRODUCED + ": indoor roll reaches +12.4 deg (paper's range [-15.8, +3.1])")
 def test_indoor_roll_range_is_the_papers(indoor):
     _, summary = indoor
     low, high = summary["roll_range_deg"]
@@ -118,7 +118,7 @@ def test_outdoor_keeps_hopping_across_the_grass_to_wood_transition(params, outdo
     assert np.std(roll) <= 2.1 + STD_TOLERANCE_DEG
 
 
-@pytest.mark.xfail(strict=True, reason=NOT_REPRODUCED + ": outdoor pitch std 2.6 deg, range [-12.0, +8.3] deg (paper 1.0, [-2.2, 2.8])")
+@pytest.mark.xfail(strict=True, reason=NOT_REPRODUCED + ": outdoor pitch std 2.3 deg, range [-10.2, +8.3] deg (paper 1.0, [-2.2, 2.8])")
 def test_outdoor_pitch_is_the_papers(outdoor):
     _, summary = outdoor
     low, high = summary["pitch_range_deg"]
@@ -148,7 +148,7 @@ def test_push_keeps_hopping_and_the_trunk_push_is_recovered_within_two_hops(para
     assert trunk["attitude_recovery_hops"] is not None and trunk["attitude_recovery_hops"] <= 2
 
 
-@pytest.mark.xfail(strict=True, reason=NOT_REPRODUCED + ": attitude back after 10 hops after the rotor-arm push (paper: 1-2)")
+@pytest.mark.xfail(strict=True, reason=NOT_REPRODUCED + ": attitude back after 4 hops after the rotor-arm push (paper: 1-2)")
 def test_rotor_arm_push_attitude_recovers_within_two_hops(params, push):
     arm, _ = _push_recovery(push[0], params)
     assert arm["attitude_recovery_hops"] is not None and arm["attitude_recovery_hops"] <= 2
@@ -174,7 +174,7 @@ def test_slope_without_propellers_falls(params):
     assert tilt.max() > 30.0
 
 
-@pytest.mark.xfail(strict=True, reason=NOT_REPRODUCED + ": slope with propellers falls at 3.85 s (paper: stays upright)")
+@pytest.mark.xfail(strict=True, reason=NOT_REPRODUCED + ": slope with propellers falls at 1.66 s (paper: stays upright)")
 def test_slope_with_propellers_stays_upright(params):
     result, summary = _run(params, "slope")
     assert not summary["fell"], f"fell at {summary['fall_time_s']} s: {summary['fall_reason']}"
