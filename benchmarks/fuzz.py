@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import tempfile
 from pathlib import Path
 
 from hopopt import params as hopopt_params
+from hopopt.benchmarking import header_line, machine_block
 from hopopt.codegen.fuzz import build_harness, python_fuzz, run_harness
 from hopopt.codegen.onboard import OnboardHFA, OnboardHFAController
 
@@ -46,6 +45,8 @@ def _summary(counts: dict) -> str:
 
 
 def run(onboard_count: int, python_count: int, seed: int, with_python: bool = True) -> dict:
+    machine = machine_block()  # before the runs: the load they start under, the calibration of this machine
+    print(header_line(machine), flush=True)
     params = hopopt_params.load()
     library = OnboardHFAController(params).library_path  # builds into the per-user cache on first use
     with tempfile.TemporaryDirectory(prefix="hfa_fuzz_") as tmp:
@@ -57,15 +58,8 @@ def run(onboard_count: int, python_count: int, seed: int, with_python: bool = Tr
         }
     if with_python:
         results["python"] = python_fuzz(params, count=python_count, seed=seed, onboard=OnboardHFA(library))
-    results["meta"] = {
-        "seed": seed,
-        "library": str(library),
-        "machine": platform.machine(),
-        "processor": platform.processor(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
-    }
+    results["meta"] = {"seed": seed, "library": str(library)}
+    results["machine"] = machine
     return results
 
 
@@ -81,13 +75,13 @@ def main(argv=None) -> int:
         parser.error("counts must be positive and the seed non-negative")
     results = run(args.onboard_count, args.python_count, args.seed, with_python=not args.no_python)
     for name, counts in results.items():
-        if name != "meta":
+        if name not in ("meta", "machine"):
             print(f"[{name}] " + _summary(counts))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2) + "\n")
         print(f"wrote {args.json}")
-    violations = sum(counts["total_violations"] for name, counts in results.items() if name != "meta")
+    violations = sum(counts["total_violations"] for name, counts in results.items() if name not in ("meta", "machine"))
     mismatches = (results.get("python", {}).get("lockstep") or {}).get("mismatches", 0)
     return 0 if violations == 0 and mismatches == 0 else 1
 
