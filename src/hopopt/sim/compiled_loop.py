@@ -80,13 +80,18 @@ from hopopt.sim.log import EventRecord
 __all__ = ["check_supported", "CompiledLoop", "LoopUnavailable", "load_library", "MAX_PATCHES", "EVENT_FIXED"]
 
 SOURCE = Path(__file__).with_name("compiled_loop.cpp")
-HEADERS = (Path(__file__).with_name("numpy_linalg.hpp"),)  # included by SOURCE
+# Included by SOURCE (one translation unit; quoted includes, found next to it in the package folder or an installed
+# wheel, package-data sim/*.hpp); all enter the build cache key.
+HEADERS = tuple(Path(__file__).with_name(name) for name in (
+    "compiled_loop.hpp", "compiled_loop_contact.hpp", "compiled_loop_integrator.hpp", "compiled_loop_sensing.hpp",
+    "compiled_loop_disturbances.hpp", "numpy_linalg.hpp",
+))  # fmt: skip
 RUNTIME = Path(__file__).resolve().parent.parent / "codegen" / "runtime"  # hfa_runtime.hpp: the twin's C structs
 _FLAGS = ("-std=c++17", "-O2", "-ffp-contract=off", "-fPIC", "-shared", "-fvisibility=hidden")
 
-MAX_PATCHES = 16  # compiled_loop.cpp MAX_PATCHES
-MAX_PUSHES = 32  # compiled_loop.cpp MAX_PUSHES
-MAX_FAULTS = 32  # compiled_loop.cpp MAX_FAULTS (per kind)
+MAX_PATCHES = 16  # compiled_loop.hpp MAX_PATCHES
+MAX_PUSHES = 32  # compiled_loop.hpp MAX_PUSHES
+MAX_FAULTS = 32  # compiled_loop.hpp MAX_FAULTS (per kind)
 SUPPORTED_FAULTS = ("rotor_stuck", "encoder_freeze", "encoder_dropout", "imu_spike", "latency_spike")
 _MAX_EVENTS = 2 + MAX_PATCHES
 _N_MODES = 5
@@ -106,7 +111,7 @@ class LoopUnavailable(RuntimeError):
 
 
 class CompiledLoopConfig(ctypes.Structure):
-    """`cl_config_t` of compiled_loop.cpp (field for field)."""
+    """`cl_config_t` of compiled_loop.hpp (field for field)."""
 
     _fields_ = [
         ("step_fn", _P * _N_MODES), ("step_work", _P * _N_MODES), ("kin_fn", _P), ("kin_work", _P),
