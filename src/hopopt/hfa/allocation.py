@@ -3,16 +3,15 @@
 Implements `eq:stance_force_qp` (leg first), `eq:leg_mapping`,
 `tau_leg_alloc = r_c x f_c_cmd`, `eq:tau_residual` and `eq:prop_residual_lsq`,
 solved with ProxSuite dense QPs that each allocator allocates once and
-warm-starts, each solution then polished to the exact optimum
-(`polish_qp`, in `hopopt.hfa.polish`), and the stance QP finished on the
-exact friction disk (`solve_disk_qp`, in `hopopt.hfa.disk`). All QP data (H, g, C, l, u in ProxSuite's form
-`min 1/2 x^T H x + g^T x  s.t.  l <= C x <= u`) and all post-processing come
-from named CasADi SX Functions, so the generated C code is the same math:
-
-* `hfa_stance_qp_data(f_cz_des, tau_des, r_c, R, J) -> H, g, C, l, u, f_cz_cmd, f_cz_max, f_cz_scaled, solve_needed`
-* `hfa_stance_force_output(y, f_cz_cmd, tau_des, r_c, R, J) -> f_c_cmd, tau_m, tau_leg_alloc, tau_res, alpha, friction_bound_active, torque_bound_active`
-* `hfa_propeller_qp_data(tau_res, R) -> H, g, C, l, u`
-* `hfa_propeller_output(delta_t, R) -> thrusts, delta_t_cmd, tau_rotor, alpha, thrust_bound_active`
+warm-starts (`_DenseQP`, in `hopopt.hfa.dense_qp`), each solution then
+polished to the exact optimum (`polish_qp`, in `hopopt.hfa.polish`), and the
+stance QP finished on the exact friction disk (`solve_disk_qp`, in
+`hopopt.hfa.disk`). All QP data (H, g, C, l, u) and all post-processing come
+from the named CasADi SX Functions of `hopopt.hfa.allocation_functions`
+(`build_functions`; their signatures, units and shapes are listed there), so
+the generated C code is the same math. This module holds the results, the
+allocators and the standalone calls, and re-exports the names of both
+modules it was split into.
 
 Choices the paper leaves open (each repeated where it is coded):
 
@@ -109,10 +108,9 @@ Choices the paper leaves open (each repeated where it is coded):
   to f_xy = 0, pulled to the anchor by the output Function. Rotors: a
   ProxSuite status other than solved, or a non-finite solution, falls back
   to dt = 0 (rotors at T_base / 3). The result says `fallback` and the next
-  ProxSuite solve starts cold. QP data that are
-  not finite (an overflowed intermediate) are not handed to ProxSuite (it
-  iterated to max_iter on them, seconds per solve): that solve fails at once
-  (`solver_status` "NON_FINITE_DATA", 0 iterations).
+  ProxSuite solve starts cold. QP data that are not finite are not handed
+  to ProxSuite: that solve fails at once (`solver_status` "NON_FINITE_DATA",
+  0 iterations; see `hopopt.hfa.dense_qp`).
 * **Activity flags.** A bound counts as active within `ACTIVE_TOLERANCE`.
 """
 
@@ -125,9 +123,32 @@ from enum import IntEnum
 
 import casadi as ca
 import numpy as np
-import proxsuite
 
 from hopopt.checks import finite_matrix, finite_vector
+from hopopt.hfa.allocation_functions import (  # noqa: F401  (re-exported: part of this module's API)
+    ACTIVE_TOLERANCE,
+    SCALED_FORCE_MARGIN,
+    ZERO_FORCE,
+    _disk_scale_sx,
+    _row_scale_sx,
+    _stance_anchor_point_sx,
+    _stance_anchor_sx,
+    _stance_rows_sx,
+    build_functions,
+    friction_polygon,
+    rp_projection_sx,
+)
+from hopopt.hfa.dense_qp import (  # noqa: F401  (re-exported: part of this module's API)
+    _NO_GUESS,
+    _SOLVED,
+    _WARM_START,
+    EPS_ABS,
+    INFEASIBILITY_TOLERANCE,
+    MAX_ITER,
+    NON_FINITE_DATA,
+    _DenseQP,
+    _QPOutcome,
+)
 from hopopt.hfa.disk import DiskActiveSet, DiskQPResult, DiskStatus
 from hopopt.hfa.disk import _solve as _solve_disk
 from hopopt.hfa.planner import BufferedFunction
@@ -139,8 +160,6 @@ from hopopt.hfa.polish import (  # noqa: F401  (re-exported: part of this module
     _polish,
     polish_qp,
 )
-from hopopt.models.rotors import Rotors
-from hopopt.models.so3 import hat_sx
 from hopopt.params import Params
 
 __all__ = [
@@ -166,23 +185,6 @@ __all__ = [
     "NON_FINITE_DATA",
 ]
 
-# A bound counts as active when the slack is below this (N for forces and
-# thrusts, N m for torques): far above the solver's 1e-9, far below any
-# physically meaningful margin.
-ACTIVE_TOLERANCE = 1e-6
-
-# Below this vertical force (N) the friction disk is a point: f_xy = 0, no QP.
-ZERO_FORCE = 1e-9
-
-# ProxSuite's primal/dual infeasibility thresholds for the HFA QPs (see _DenseQP).
-INFEASIBILITY_TOLERANCE = 1e-12
-
-# Solver settings: a tight absolute tolerance (the QPs are 2- and 3-variable
-# problems with O(1..100) data, so this costs few iterations) and an iteration
-# cap far above the few tens the warm-started solves take.
-EPS_ABS = 1e-9
-MAX_ITER = 1000
-
 
 class QPStatus(IntEnum):
     """Outcome of one allocation QP; the integer is what the diagnostics log."""
@@ -192,242 +194,6 @@ class QPStatus(IntEnum):
     SKIPPED = 2  # no QP needed (vertical force zero)
     NOT_RUN = 3  # not this phase's QP, or the step faulted before it
     DISABLED = 4  # propellers disabled by the controller
-
-
-# --------------------------------------------------------------------------- #
-# Geometry helpers
-# --------------------------------------------------------------------------- #
-
-
-def friction_polygon(sides: int) -> tuple[np.ndarray, float]:
-    """Outward unit normals (sides, 2) of a regular polygon with edge normals at the azimuths (2k + 1) pi / sides, and cos(pi / sides).
-
-    The rows `normals @ y <= mu` are the polygon *circumscribed* about the
-    disk ||y|| <= mu (ProxSuite's relaxation in `StanceAllocator`; its
-    vertices lie at radius mu / cos(pi / sides), azimuths 2 pi k / sides).
-    """
-    if isinstance(sides, bool) or not isinstance(sides, (int, np.integer)) or sides < 3:
-        raise ValueError(f"sides must be an integer >= 3 (got {sides!r})")
-    angles = (2 * np.arange(sides) + 1) * np.pi / sides
-    return np.stack([np.cos(angles), np.sin(angles)], axis=1), math.cos(math.pi / sides)
-
-
-def rp_projection_sx(R):
-    """(2, 3) P = [R e_x, R e_y]^T: (roll, pitch) components of a world-frame moment (body x, y axes)."""
-    return R[:, 0:2].T
-
-
-def _row_scale_sx(slopes, lower, upper):
-    """Largest alpha in [0, 1] with lower <= alpha * slopes <= upper on every row the full step breaks.
-
-    The origin (the anchor) is feasible; rows the full step (alpha = 1)
-    satisfies do not limit alpha, so a solver point that sits exactly on a
-    bound the anchor also touches is kept (a round-off slope there would
-    otherwise pull it all the way back to the anchor).
-    """
-    alpha = ca.SX(1)
-    for j in range(slopes.shape[0]):
-        s = slopes[j]
-        limit = ca.if_else(
-            s > upper[j], upper[j] / s, ca.if_else(s < lower[j], lower[j] / s, 2)
-        )
-        alpha = ca.fmin(alpha, limit)
-    return ca.fmax(0, alpha)
-
-
-# --------------------------------------------------------------------------- #
-# CasADi Functions
-# --------------------------------------------------------------------------- #
-
-
-def _disk_scale_sx(anchor, step, radius):
-    """Largest alpha in [0, 1] with ||anchor + alpha step|| <= radius, when the full step leaves the disk (else 1).
-
-    The anchor is inside (||anchor|| < radius): the positive root of
-    ||step||^2 alpha^2 + 2 (anchor . step) alpha + ||anchor||^2 - radius^2,
-    each branch in the form without cancellation.
-    """
-    ss = ca.dot(step, step)
-    a_s = ca.dot(anchor, step)
-    c = ca.dot(anchor, anchor) - radius**2  # <= 0
-    end = anchor + step
-    root = ca.sqrt(ca.fmax(0, a_s**2 - ss * c))
-    alpha = ca.if_else(a_s >= 0, -c / ca.fmax(a_s + root, 1e-300), (root - a_s) / ca.fmax(ss, 1e-300))
-    return ca.if_else(ca.dot(end, end) > radius**2, ca.fmin(1, ca.fmax(0, alpha)), 1)
-
-
-def _stance_rows_sx(f_cz, R, J, normals, mu, tau_max):
-    """Physical constraint rows of ProxSuite's stance QP in f_xy (N): C (N+3, 2), l, u, and J^T R^T.
-
-    Rows: the circumscribed polygon n_k . f_xy <= mu f_cz (lower bound the
-    redundant -(mu f_cz + 1 N)); torque -tau_max <= (-J^T R^T [f_xy; f_cz])_j <= tau_max.
-    """
-    JtRt = J.T @ R.T  # tau_m = -J^T R^T f_c
-    G = -JtRt[:, 0:2]
-    torque_offset = -JtRt[:, 2] * f_cz
-    sides = normals.shape[0]
-    C = ca.vertcat(ca.DM(normals), G)
-    polygon_upper = ca.repmat(mu * f_cz, sides, 1)
-    polygon_lower = ca.repmat(-(mu * f_cz + 1.0), sides, 1)
-    lower = ca.vertcat(polygon_lower, -tau_max - torque_offset)
-    upper = ca.vertcat(polygon_upper, tau_max - torque_offset)
-    return C, lower, upper, JtRt
-
-
-# The vertical force is kept this fraction below f_cz_max, so the QP posed on
-# it always has a feasible set with an interior (ProxSuite reported false
-# infeasibility on the sliver left at 0.1 % below the limit).
-SCALED_FORCE_MARGIN = 1e-2
-
-
-def _stance_anchor_sx(r_c, JtRt, mu, tau_max):
-    """The force direction the leg can push hardest along without a moment, and the vertical limits.
-
-    Returns (y_axial, f_cz_max_zero, f_cz_max): y_axial (2,) is f_xy / f_cz of
-    the force along the leg axis (foot to CoM, zero moment about the CoM),
-    clipped to 99 % of the friction disk radius mu; f_cz_max_zero (N) is the
-    largest vertical force with f_xy = 0 inside the torque bound, f_cz_max (N)
-    the larger of that and the largest along y_axial. For every f_cz <=
-    f_cz_max the stance QP is feasible: f_xy = 0 is a feasible point up to
-    f_cz_max_zero, f_cz y_axial beyond it (strictly inside the disk).
-    """
-    d = -r_c  # from the foot to the CoM: the force on the body with no moment about the CoM
-    y_axial = d[0:2] / ca.fmax(d[2], 1e-6)
-    reach = ca.norm_2(y_axial)
-    cap = (1 - SCALED_FORCE_MARGIN) * mu  # strictly inside the disk
-    y_axial = y_axial * ca.fmin(1, cap / ca.fmax(reach, 1e-12))
-
-    def vertical_limit(y):
-        gain = ca.mmax(ca.fabs(JtRt @ ca.vertcat(y, 1)))
-        return tau_max / ca.fmax(gain, 1e-12)
-
-    f_cz_max_zero = vertical_limit(ca.DM.zeros(2))
-    f_cz_max = ca.fmax(f_cz_max_zero, vertical_limit(y_axial))
-    return y_axial, f_cz_max_zero, f_cz_max
-
-
-def _stance_anchor_point_sx(f_cz, y_axial, f_cz_max_zero):
-    """A torque- and friction-feasible f_xy (N) at f_cz <= f_cz_max: 0, or along the leg axis beyond f_cz_max_zero."""
-    return ca.if_else(f_cz <= f_cz_max_zero, ca.DM.zeros(2), f_cz * y_axial)
-
-
-def build_functions(params: Params) -> dict[str, ca.Function]:
-    """The allocation Functions for one parameter set (limits, mu, polygon sides, rotor geometry baked in)."""
-    if not isinstance(params, Params):
-        raise TypeError(f"params must be hopopt.params.Params (got {type(params).__name__})")
-    limits, gains = params.robot.limits, params.hfa
-    tau_max, mu = limits.tau_max, limits.mu
-    normals, _ = friction_polygon(gains.friction_polygon_sides)
-    sides = normals.shape[0]
-    options = {"cse": True}
-
-    f_cz_des = ca.SX.sym("f_cz_des")
-    f_cz_cmd = ca.SX.sym("f_cz_cmd")
-    y = ca.SX.sym("y", 2)
-    tau_des = ca.SX.sym("tau_des", 3)
-    tau_res = ca.SX.sym("tau_res", 3)
-    r_c = ca.SX.sym("r_c", 3)
-    R = ca.SX.sym("R", 3, 3)
-    J = ca.SX.sym("J", 3, 3)
-    delta_t = ca.SX.sym("delta_t", 3)
-    P = rp_projection_sx(R)
-    r_hat = hat_sx(r_c)
-
-    # --- stance QP data ------------------------------------------------ #
-    JtRt = J.T @ R.T
-    # The QP at f_cz is feasible iff some f_xy in the disk keeps every motor
-    # within tau_max; f_cz_max (closed form, see _stance_anchor_sx) guarantees one.
-    _, _, f_cz_max = _stance_anchor_sx(r_c, JtRt, mu, tau_max)
-    f_cz_scaled = f_cz_des > (1 - SCALED_FORCE_MARGIN) * f_cz_max
-    f_cz = ca.if_else(f_cz_scaled, (1 - SCALED_FORCE_MARGIN) * f_cz_max, f_cz_des)
-    # (r_c x f_c)_rp - (tau_des)_rp = A f_xy + b
-    A = P @ r_hat[:, 0:2]
-    b = P @ r_hat[:, 2] * f_cz - P @ tau_des
-    # Scaled QP (see the module docstring): y = f_xy / f_cz, objective divided by
-    # s = f_cz (f_cz |A|^2 + |A| |b|), torque rows divided by tau_max.
-    f_safe = ca.fmax(f_cz, ZERO_FORCE)
-    norm_A = ca.norm_fro(A)
-    s = ca.fmax(f_safe * (f_safe * norm_A**2 + norm_A * ca.norm_2(b)), 1e-300)
-    C_phys, lower_phys, upper_phys, _ = _stance_rows_sx(f_cz, R, J, normals, mu, tau_max)
-    G = C_phys[sides:, :]
-    C = ca.vertcat(ca.DM(normals), f_safe * G / tau_max)
-    lower = ca.vertcat(ca.DM.ones(sides, 1) * -(mu + 1.0), lower_phys[sides:] / tau_max)
-    upper = ca.vertcat(ca.DM.ones(sides, 1) * mu, upper_phys[sides:] / tau_max)
-    H = 2 * f_safe**2 * (A.T @ A) / s
-    g = 2 * f_safe * (A.T @ b) / s
-    solve_needed = f_cz > ZERO_FORCE
-    stance_data = ca.Function(
-        "hfa_stance_qp_data",
-        [f_cz_des, tau_des, r_c, R, J],
-        [ca.densify(x) for x in (H, g, C, lower, upper, f_cz, f_cz_max, f_cz_scaled, solve_needed)],
-        ["f_cz_des", "tau_des", "r_c", "R", "J"],
-        ["H", "g", "C", "l", "u", "f_cz_cmd", "f_cz_max", "f_cz_scaled", "solve_needed"],
-        options,
-    )
-
-    # --- stance output: exact feasibility, eq:leg_mapping, tau_leg_alloc, eq:tau_residual
-    C_phys, lower_phys, upper_phys, JtRt = _stance_rows_sx(f_cz_cmd, R, J, normals, mu, tau_max)
-    y_axial, f_cz_max_zero, _ = _stance_anchor_sx(r_c, JtRt, mu, tau_max)
-    anchor = _stance_anchor_point_sx(f_cz_cmd, y_axial, f_cz_max_zero)
-    # Pull the solver's point toward the feasible anchor until the torque rows and the
-    # disk hold exactly (the polygon rows are ProxSuite's relaxation: not enforced here).
-    step = f_cz_cmd * y - anchor
-    G_phys = C_phys[sides:, :]
-    alpha_rows = _row_scale_sx(G_phys @ step, lower_phys[sides:] - G_phys @ anchor, upper_phys[sides:] - G_phys @ anchor)
-    alpha = ca.fmin(alpha_rows, _disk_scale_sx(anchor, step, mu * f_cz_cmd))
-    f_c = ca.vertcat(anchor + alpha * step, f_cz_cmd)
-    tau_m_raw = -JtRt @ f_c
-    tau_m = ca.fmin(tau_max, ca.fmax(-tau_max, tau_m_raw))
-    tau_leg_alloc = ca.cross(r_c, f_c)
-    friction_slack = ca.norm_2(f_c[0:2]) - mu * f_cz_cmd  # N, the disk of eq:stance_force_qp
-    friction_active = ca.logic_and(f_cz_cmd > ZERO_FORCE, friction_slack >= -ACTIVE_TOLERANCE)
-    torque_active = ca.mmax(ca.fabs(tau_m_raw)) >= tau_max - ACTIVE_TOLERANCE
-    stance_output = ca.Function(
-        "hfa_stance_force_output",
-        [y, f_cz_cmd, tau_des, r_c, R, J],
-        [ca.densify(x) for x in (f_c, tau_m, tau_leg_alloc, tau_des - tau_leg_alloc, alpha, friction_active, torque_active)],
-        ["y", "f_cz_cmd", "tau_des", "r_c", "R", "J"],
-        ["f_c_cmd", "tau_m", "tau_leg_alloc", "tau_res", "alpha", "friction_bound_active", "torque_bound_active"],
-        options,
-    )
-
-    # --- propeller QP data --------------------------------------------- #
-    rotors = Rotors(params)
-    M = ca.DM(rotors.moment_map_body[0:2, :])  # (M_t dt)_rp = R[:, :2]^T R M_t^B dt = (M_t^B dt)_xy
-    lam = gains.residual_regularization
-    T_base, t_max, T_max = limits.T_base, limits.t_max, limits.T_max
-    b_res = -P @ tau_res
-    C_prop = ca.DM(np.vstack([np.eye(3), np.ones((1, 3))]))
-    lower_prop = ca.DM([-T_base / 3] * 3 + [-T_base])
-    upper_prop = ca.DM([t_max - T_base / 3] * 3 + [T_max - T_base])
-    H_prop = 2 * (M.T @ M + lam * ca.DM.eye(3))
-    propeller_data = ca.Function(
-        "hfa_propeller_qp_data",
-        [tau_res, R],
-        [ca.densify(ca.SX(x)) for x in (H_prop, 2 * M.T @ b_res, C_prop, lower_prop, upper_prop)],
-        ["tau_res", "R"],
-        ["H", "g", "C", "l", "u"],
-        options,
-    )
-
-    # --- propeller output ---------------------------------------------- #
-    alpha_t = _row_scale_sx(C_prop @ delta_t, lower_prop, upper_prop)
-    dt_cmd = alpha_t * delta_t
-    thrusts = ca.fmin(t_max, ca.fmax(0, T_base / 3 + dt_cmd))
-    tau_rotor = R @ ca.DM(rotors.moment_map_body) @ thrusts
-    thrust_active = ca.logic_or(
-        ca.logic_or(ca.mmax(thrusts) >= t_max - ACTIVE_TOLERANCE, ca.mmin(thrusts) <= ACTIVE_TOLERANCE),
-        ca.sum1(thrusts) >= T_max - ACTIVE_TOLERANCE,
-    )
-    propeller_output = ca.Function(
-        "hfa_propeller_output",
-        [delta_t, R],
-        [ca.densify(x) for x in (thrusts, dt_cmd, tau_rotor, alpha_t, thrust_active)],
-        ["delta_t", "R"],
-        ["thrusts", "delta_t_cmd", "tau_rotor", "alpha", "thrust_bound_active"],
-        options,
-    )
-    return {f.name(): f for f in (stance_data, stance_output, propeller_data, propeller_output)}
 
 
 # --------------------------------------------------------------------------- #
@@ -500,109 +266,6 @@ class FlightAllocationResult:
 # --------------------------------------------------------------------------- #
 # Allocators (each owns its ProxSuite workspace)
 # --------------------------------------------------------------------------- #
-
-
-_SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-_NO_GUESS = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
-_WARM_START = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-
-
-@dataclass(frozen=True)
-class _QPOutcome:
-    """One `_DenseQP.solve`: the solution (None on failure), ProxSuite's status name and iterations, the wall time, the polish."""
-
-    x: np.ndarray | None
-    solver_status: str
-    iterations: int
-    time_us: float
-    polish_failed: bool  # solved, but the polish was rejected: x is ProxSuite's own solution
-    active: np.ndarray | None = None  # the accepted polish's working set (+1 upper / -1 lower / 0 per row), else None
-
-
-# `solver_status` of a QP not handed to ProxSuite because its data were not finite (status FAILED).
-NON_FINITE_DATA = "NON_FINITE_DATA"
-
-
-class _DenseQP:
-    """A ProxSuite dense QP allocated once: init on the first solve, then update + warm-started solve, then `polish_qp`."""
-
-    def __init__(self, n: int, n_in: int, eps_abs: float, max_iter: int):
-        if not (isinstance(max_iter, (int, np.integer)) and not isinstance(max_iter, bool) and max_iter >= 1):
-            raise ValueError(f"max_iter must be a positive integer (got {max_iter!r})")
-        if not (np.isfinite(eps_abs) and eps_abs > 0):
-            raise ValueError(f"eps_abs must be positive (got {eps_abs!r})")
-        self.qp = proxsuite.proxqp.dense.QP(n, 0, n_in)
-        self.qp.settings.eps_abs = float(eps_abs)
-        self.qp.settings.eps_rel = 0.0
-        self.qp.settings.max_iter = int(max_iter)
-        self.qp.settings.initial_guess = _WARM_START
-        self.qp.settings.verbose = False
-        # Both QPs are feasible by construction (the stance QP through its anchor,
-        # the propeller QP at delta_t = 0): ProxSuite's infeasibility tests (1e-4
-        # by default) only misfire on them, on thin feasible sets near the limits.
-        self.qp.settings.eps_primal_inf = INFEASIBILITY_TOLERANCE
-        self.qp.settings.eps_dual_inf = INFEASIBILITY_TOLERANCE
-        self.initialized = False
-
-    def reset(self) -> None:
-        """Forget the warm start: the next solve re-initializes (cold start)."""
-        self.initialized = False
-
-    def solve(self, H, g, C, l, u) -> _QPOutcome:
-        """Solve, then polish a solved QP (`polish_qp`); the time covers update + solve + polish, in us.
-
-        The warm start of the next solve is ProxSuite's own last iterate (its
-        results are not overwritten by the polished point), as before the
-        polish existed.
-        """
-        start = time.perf_counter()
-        if not (np.isfinite(H).all() and np.isfinite(g).all() and np.isfinite(C).all() and np.isfinite(l).all() and np.isfinite(u).all()):
-            # Non-finite data (inputs so large that an intermediate overflowed): ProxSuite
-            # would run to max_iter on it, for seconds; fail at once, as the onboard twin does.
-            self.initialized = False
-            return _QPOutcome(x=None, solver_status=NON_FINITE_DATA, iterations=0, time_us=(time.perf_counter() - start) * 1e6, polish_failed=False)
-        warm = self.initialized
-        if warm:
-            self.qp.update(H=H, g=g, C=C, l=l, u=u)
-            self.qp.solve()
-        else:
-            self._cold_solve(H, g, C, l, u)
-        results = self.qp.results
-        iterations = int(results.info.iter)
-        ok = results.info.status == _SOLVED and bool(np.isfinite(results.x).all())
-        if not ok and warm:
-            # ProxSuite sometimes reports a feasible-by-construction QP infeasible
-            # from a warm start (carried-over proximal parameters); one retry from
-            # scratch, as the onboard twin does, before falling back.
-            self._cold_solve(H, g, C, l, u)
-            results = self.qp.results
-            iterations += int(results.info.iter)
-            ok = results.info.status == _SOLVED and bool(np.isfinite(results.x).all())
-        info = results.info
-        x = results.x
-        polish_failed = False
-        active = None
-        if ok:
-            polished = _polish(H, g, C, l, u, x, results.z)
-            polish_failed = not polished.accepted
-            x = polished.x if polished.accepted else x.copy()
-            active = polished.active if polished.accepted else None
-        else:
-            self.initialized = False  # do not warm-start from a failed solve
-            x = None
-        elapsed_us = (time.perf_counter() - start) * 1e6
-        return _QPOutcome(
-            x=x, solver_status=info.status.name, iterations=iterations, time_us=elapsed_us, polish_failed=polish_failed, active=active
-        )
-
-    def _cold_solve(self, H, g, C, l, u) -> None:
-        # A cold start must not depend on what the workspace solved before
-        # (reset -> reproducible runs; failure -> no garbage warm start).
-        self.qp.settings.initial_guess = _NO_GUESS
-        self.qp.init(H, g, None, None, C, l, u)
-        self.qp.solve()
-        self.qp.settings.initial_guess = _WARM_START
-        self.initialized = True
 
 
 def _get_functions(params: Params) -> dict[str, ca.Function]:
