@@ -37,7 +37,7 @@ def _run(args) -> int:
 
     if ResultStore(args.out).has_rows() and not args.resume:
         raise ValueError(f"--out {args.out}: already holds a sweep; pass --resume to continue it, or choose another folder")
-    spec = load_spec(args.spec, seeds=args.seeds, duration=args.duration, controllers=args.controllers)
+    spec = load_spec(args.spec, seeds=args.seeds, duration=args.duration, controllers=args.controllers, engine=args.engine)
     points = spec.points(keep_logs=args.keep_logs)
     where = (f"the Dask scheduler at {args.scheduler}" if args.scheduler else
              "this process" if args.workers == 0 else f"a LocalCluster of {args.workers or default_workers()} worker processes")
@@ -103,6 +103,9 @@ def add_parser(sub) -> None:
     p.add_argument("--seeds", default=None, help="override the spec's seeds, e.g. 0-1 or 0,3")
     p.add_argument("--duration", type=float, default=None, help="override the spec's simulated seconds")
     p.add_argument("--controllers", default=None, help="override the spec's controllers, comma-separated")
+    p.add_argument("--engine", default=None, choices=("python", "compiled"),
+                   help="override the spec's engine: compiled runs whole ticks in C++ (SRB plant, hfa-onboard only; "
+                        "the same runs as the Python engine, about 10x faster)")
     p.add_argument("--keep-logs", action="store_true", help="also keep every run's log as DIR/logs/<key>.npz")
     p.add_argument("--retries", type=int, default=2, help="Dask retries per run (default: 2)")
     p.add_argument("--json", default=None, help="write {total, computed, reused, failed, dataset} to this path")

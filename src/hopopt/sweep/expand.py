@@ -247,7 +247,7 @@ def expand(spec: SweepSpec) -> list[RunPoint]:
                     plant_params=resolved.plant_params, controller_params=resolved.controller_params,
                     scenario=resolved.scenario, scenario_name=resolved.scenario_name, scenario_source=resolved.scenario_source,
                     push_trigger=resolved.trigger, axis_values=tuple(sample.items()), recorded_paths=recorded,
-                    version=hopopt.__version__, controller_resolved=checked[(name, overrides)],
+                    version=hopopt.__version__, controller_resolved=checked[(name, overrides)], engine=spec.engine,
                 ))  # fmt: skip
     return points
 

@@ -136,6 +136,7 @@ class RunPoint:
     recorded_paths: tuple[str, ...] = ()  # parameter paths whose plant and controller values go into the row
     version: str = ""
     controller_resolved: str = ""  # canonical JSON of the controller's resolved settings and timing (`controller_resolution`)
+    engine: str = "python"  # simulate's engine; in the key only when not "python" (the keys of existing stores stay)
     keep_log: bool = False
     _key: str = field(default="", compare=False, repr=False)
 
@@ -147,6 +148,7 @@ class RunPoint:
             "controller": {"name": self.controller, "overrides": sorted([list(o) for o in self.controller_overrides], key=lambda o: o[0]),
                            "resolved": json.loads(self.controller_resolved) if self.controller_resolved else None},
             "plant": self.plant,
+            **({"engine": self.engine} if self.engine != "python" else {}),
             "sensing": dict(self.sensing),
             "seed": self.seed,
             "duration_s": self.duration,
@@ -346,7 +348,7 @@ def _simulate(point: RunPoint, scenario=None) -> _Simulated:
                            "that planned the sweep (a different hopopt installation or config files?)")
     controller = controller_spec(point.controller, point.controller_overrides)(controller_params)
     result = simulate(plant_params, scenario, controller, plant=point.plant, sensing=SensingPreset(**dict(point.sensing)),
-                      seed=point.seed, duration=point.duration, progress=False)
+                      seed=point.seed, duration=point.duration, progress=False, engine=point.engine)
     return _Simulated(result, plant_params, controller, controller_params)
 
 

@@ -15,6 +15,7 @@ whose message starts with the dotted key, e.g. ``axes.plant.robot.mass``)::
     combine = "grid"                 # "grid" (product of the axes) | "latin_hypercube"
     samples = 32                     # uniform axes' draws; the hypercube's size
     sampling_seed = 0                # seeds uniform draws and the hypercube
+    engine = "python"                # "python" | "compiled" (whole ticks in C++: SRB plant, hfa-onboard only)
 
     [fixed]                          # single values, any axis path (not columns of the rows)
     "scenario.command.v_x_mps" = [0.0]
@@ -99,7 +100,7 @@ PUSH_FIELDS = {
 PUSH_PHASES = ("flight", "stance")
 PUSH_POINTS = ("trunk", "rotor_1", "rotor_2", "rotor_3")
 _TOP = {
-    "name", "description", "scenario", "config", "controllers", "plant", "sensing", "seeds", "duration_s",
+    "name", "description", "scenario", "config", "controllers", "plant", "sensing", "seeds", "duration_s", "engine",
     "combine", "samples", "sampling_seed", "fixed", "controller_settings", "push", "axes", "nominal",
 }  # fmt: skip
 _PUSH_KEYS = {"point", "point_m", "duration_s", "magnitude_N", "direction_deg", "elevation_deg", "phase", "start_s", "hop", "delay_s"}
@@ -193,6 +194,7 @@ class SweepSpec:
     fixed: tuple[tuple[str, object], ...]
     axes: tuple[Axis, ...]
     push: PushTemplate | None
+    engine: str = "python"  # simulate's engine for every run: "python" or "compiled" (SRB plant, hfa-onboard only)
     base_params: object = field(default=None, compare=False, repr=False)  # a Params used instead of `config`
     _points: list = field(default_factory=list, compare=False, repr=False)
 
@@ -223,7 +225,7 @@ class SweepSpec:
             "scenario": self.scenario, "config": self.config, "controllers": list(self.controllers),
             "controller_settings": {n: dict(o) for n, o in self.controller_settings}, "plant": self.plant,
             "sensing": self.sensing, "seeds": list(self.seeds), "duration_s": self.duration, "combine": self.combine,
-            "samples": self.samples, "sampling_seed": self.sampling_seed, "fixed": dict(self.fixed),
+            "samples": self.samples, "sampling_seed": self.sampling_seed, "fixed": dict(self.fixed), "engine": self.engine,
             "axes": [a.to_json() for a in self.axes], "push": None if self.push is None else dataclasses.asdict(self.push),
         }  # fmt: skip
 
@@ -233,12 +235,14 @@ class SweepSpec:
 # --------------------------------------------------------------------------- #
 
 
-def load_spec(path: str | Path, seeds=None, duration: float | None = None, controllers=None) -> SweepSpec:
-    """Load and validate a spec file; `seeds` ("A-B", "0,2" or a list), `duration` (s) and
-    `controllers` (a list or "a,b") override the file's values. Packaged specs are found by
-    name (`push_map`, `model_error`, `friction_lag`)."""
+def load_spec(path: str | Path, seeds=None, duration: float | None = None, controllers=None, engine: str | None = None) -> SweepSpec:
+    """Load and validate a spec file; `seeds` ("A-B", "0,2" or a list), `duration` (s),
+    `controllers` (a list or "a,b") and `engine` ("python" or "compiled") override the file's
+    values. Packaged specs are found by name (`push_map`, `model_error`, `friction_lag`)."""
     path = _spec_path(path)
     data = read_toml(path, "sweep spec", SpecError)
+    if engine is not None:
+        data["engine"] = engine
     if seeds is not None:
         data["seeds"] = seeds
     if duration is not None:
@@ -340,6 +344,16 @@ def spec_from_dict(data: dict, default_name: str = "sweep", source: str = "<dict
     if combine == "latin_hypercube" and samples is None:
         _fail("samples", "required with combine = 'latin_hypercube'")
     sampling_seed = _int("sampling_seed", data.get("sampling_seed", 0))
+    engine = data.get("engine", "python")
+    if engine not in ("python", "compiled"):
+        _fail("engine", f"must be 'python' or 'compiled' (got {engine!r})")
+    if engine == "compiled":
+        # What the compiled loop runs (hopopt.sim.compiled_loop): refused here, before any run, not per point.
+        if plant != "srb":
+            _fail("engine", f"'compiled' runs the SRB plant only (the spec's plant is {plant!r})")
+        others = [c for c in controllers if c != "hfa-onboard"]
+        if others:
+            _fail("engine", f"'compiled' runs the onboard HFA twin only (controllers {others} need engine = 'python')")
 
     fixed = data.get("fixed", {})
     if not isinstance(fixed, dict):
@@ -378,7 +392,7 @@ def spec_from_dict(data: dict, default_name: str = "sweep", source: str = "<dict
         name=name, description=description, source_path=source, scenario=scenario, config=config,
         controllers=tuple(controllers), controller_settings=controller_settings, plant=plant, sensing=sensing,
         seeds=tuple(seeds), duration=duration, combine=combine, samples=samples, sampling_seed=sampling_seed,
-        fixed=tuple(fixed.items()), axes=tuple(axes), push=push, base_params=params,
+        fixed=tuple(fixed.items()), axes=tuple(axes), push=push, engine=engine, base_params=params,
     )  # fmt: skip
     from hopopt.sweep.expand import with_nominals
 
