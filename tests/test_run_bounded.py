@@ -331,3 +331,29 @@ def test_first_use_compilation_says_what_it_does_without_a_tty(tmp_path):
     assert "compiling " in first.stderr and "(first use, cached in " in first.stderr and str(tmp_path) in first.stderr
     again = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert again.returncode == 0 and "compiling" not in again.stderr  # cached: silent
+
+
+def test_a_signal_during_a_finalizer_is_not_lost():
+    """A SIGINT that lands inside a __del__ (a twin's workspace freed by the garbage collector) still stops the run."""
+    import os
+    import signal
+    import time
+
+    from hopopt.interrupts import SignalInterrupt, stop_on_signals
+
+    seen = []
+
+    class FreedByTheCollector:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)  # the handler runs at the next bytecode, inside this __del__
+            for _ in range(1000):
+                seen.append(None)
+            seen.clear()
+
+    with stop_on_signals() as state:
+        with pytest.raises(SignalInterrupt) as stop:
+            FreedByTheCollector()  # dropped at once: __del__ runs here
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:  # the run goes on; the signal must arrive again, outside __del__
+                time.sleep(0.001)
+    assert stop.value.signal_name == "SIGINT" and state["received"] == "SIGINT"
