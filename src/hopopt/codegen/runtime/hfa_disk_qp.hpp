@@ -66,6 +66,22 @@ struct ActiveSet {
   int planes[2] = {-1, -1};
 };
 
+// The disk problem's active set read off the polygon QP's polished working set (_hint of allocation.py):
+// `active` holds the `sides` polygon rows, then the three torque rows (+1 upper, -1 lower, 0 inactive).
+// A polygon row active means the disk; a torque row its upper (2 j) or lower (2 j + 1) half-plane. Returns
+// false (no hint) for a set the disk problem cannot have: more than two planes, or the disk with more than one.
+inline bool hint_from_polygon(const int* active, int sides, ActiveSet* hint) {
+  *hint = ActiveSet();
+  for (int i = 0; i < sides; ++i) hint->disk = hint->disk || active[i] != 0;
+  for (int j = 0; j < 3; ++j) {
+    const int side = active[sides + j];
+    if (side == 0) continue;
+    if (hint->n_planes == 2) return false;
+    hint->planes[hint->n_planes++] = 2 * j + (side > 0 ? 0 : 1);
+  }
+  return !(hint->disk && hint->n_planes > 1);
+}
+
 // DiskQPResult (multipliers zero unless kkt_verified).
 struct Result {
   double y[2] = {0.0, 0.0};

@@ -339,18 +339,7 @@ int main(int argc, char** argv) {
       const bool solved = qp.solve(x, &iterations);
       if (qp.polish_failed) ++stance.reference_polish_failed;
       hfa_disk::ActiveSet hint;
-      bool use_hint = solved && qp.has_active;
-      for (int i = 0; use_hint && i < kSides; ++i) hint.disk = hint.disk || qp.active[i] != 0;
-      for (int j = 0; use_hint && j < 3; ++j) {
-        const int side = qp.active[kSides + j];
-        if (side == 0) continue;
-        if (hint.n_planes == 2) {
-          use_hint = false;
-          break;
-        }
-        hint.planes[hint.n_planes++] = 2 * j + (side > 0 ? 0 : 1);
-      }
-      if (hint.disk && hint.n_planes > 1) use_hint = false;
+      const bool use_hint = solved && qp.has_active && hfa_disk::hint_from_polygon(qp.active, kSides, &hint);
       hfa_disk::Result reference;
       hfa_disk::solve_disk_qp(c.H, c.g, c.C + kSides, kNIn, c.l + kSides, c.u + kSides, 3, HFA_MU, use_hint ? &hint : nullptr,
                               &reference);

@@ -123,20 +123,7 @@ struct StanceSolver {
     outcome.polish_failed = qp.polish_failed;
     if (qp.non_finite) return outcome;
     hfa_disk::ActiveSet hint;
-    bool use_hint = solved && qp.has_active;
-    if (use_hint) {
-      for (int i = 0; i < kStanceSides; ++i) hint.disk = hint.disk || qp.active[i] != 0;
-      for (int j = 0; j < 3; ++j) {
-        const int side = qp.active[kStanceSides + j];
-        if (side == 0) continue;
-        if (hint.n_planes == 2) {
-          use_hint = false;
-          break;
-        }
-        hint.planes[hint.n_planes++] = 2 * j + (side > 0 ? 0 : 1);
-      }
-      if (hint.disk && hint.n_planes > 1) use_hint = false;
-    }
+    const bool use_hint = solved && qp.has_active && hfa_disk::hint_from_polygon(qp.active, kStanceSides, &hint);
     hfa_disk::solve_disk_qp(H, g, C + kStanceSides, kStanceNIn, l + kStanceSides, u + kStanceSides, 3, mu,
                             use_hint ? &hint : nullptr, &disk);
 #else
