@@ -9,22 +9,34 @@
 
 namespace {
 
+// One row of the log's estimate block (est_p, est_v, est_R row-major, est_omega, est_q, est_qd: 24 doubles).
+inline void write_estimate_row(const double* p, const double* v, const double* R, const double* omega, const double* q,
+                               const double* qd, double* est_row) {
+  for (int i = 0; i < 3; ++i) est_row[i] = p[i], est_row[3 + i] = v[i], est_row[15 + i] = omega[i];
+  for (int i = 0; i < 9; ++i) est_row[6 + i] = R[i];
+  for (int i = 0; i < 3; ++i) est_row[18 + i] = q[i], est_row[21 + i] = qd[i];
+}
+
+// The measurement Function's input (sim_sensing_measurement): q, qd, R, omega of the plant, then the tick's 12 noise draws.
+inline void pack_measurement_input(const double* q, const double* qd, const double* R, const double* omega,
+                                   const double* noise, double* in) {
+  std::memcpy(in, q, 3 * sizeof(double));
+  std::memcpy(in + 3, qd, 3 * sizeof(double));
+  std::memcpy(in + 6, R, 9 * sizeof(double));
+  std::memcpy(in + 15, omega, 3 * sizeof(double));
+  std::memcpy(in + 18, noise, 12 * sizeof(double));
+}
+
 // ---------------------------------------------------------------- sensing (sensing.py Estimator.measure / _estimate)
 // Estimator.measure
 inline void Loop::measure(double t, const double* noise, double* est_row) {
   const double *p = x, *v = x + 3, *R = x + 6, *omega = x + 15, *q = x + 18, *qd = x + 21;
   if (c.n_encoder_faults || c.n_imu_faults) return measure_faulty(t, noise, est_row);
   if (!c.kinematic_estimator) {
-    for (int i = 0; i < 3; ++i) est_row[i] = p[i], est_row[3 + i] = v[i], est_row[15 + i] = omega[i];
-    for (int i = 0; i < 9; ++i) est_row[6 + i] = R[i];
-    for (int i = 0; i < 3; ++i) est_row[18 + i] = q[i], est_row[21 + i] = qd[i];
+    write_estimate_row(p, v, R, omega, q, qd, est_row);
     return;
   }
-  std::memcpy(meas_in, q, 3 * sizeof(double));
-  std::memcpy(meas_in + 3, qd, 3 * sizeof(double));
-  std::memcpy(meas_in + 6, R, 9 * sizeof(double));
-  std::memcpy(meas_in + 15, omega, 3 * sizeof(double));
-  std::memcpy(meas_in + 18, noise, 12 * sizeof(double));
+  pack_measurement_input(q, qd, R, omega, noise, meas_in);
   if (meas(meas_in, meas_out)) casadi_error = true;
   estimate(t, meas_out, meas_out, meas_out + 3, true, est_row);
 }
@@ -58,9 +70,7 @@ inline void Loop::estimate(double t, const double* r, const double* q_meas, cons
     }
   }
   std::memcpy(p_est_prev, p_est, sizeof p_est);
-  for (int i = 0; i < 3; ++i) est_row[i] = p_est[i], est_row[3 + i] = v_est[i], est_row[15 + i] = r[15 + i];
-  for (int i = 0; i < 9; ++i) est_row[6 + i] = r[6 + i];
-  for (int i = 0; i < 3; ++i) est_row[18 + i] = q_meas[i], est_row[21 + i] = qd_meas[i];
+  write_estimate_row(p_est, v_est, r + 6, r + 15, q_meas, qd_meas, est_row);
 }
 
 // so3.exp_np (Rodrigues, numpy's operations): rotation vector w (3,) rad -> R (3, 3) row-major
@@ -117,16 +127,10 @@ inline void Loop::measure_faulty(double t, const double* noise, double* est_row)
     remember(q_meas, qd_meas, dropped);
     for (int j = 0; j < 3; ++j)
       if (dropped[j]) q_meas[j] = qd_meas[j] = NAN;
-    for (int i = 0; i < 3; ++i) est_row[i] = p[i], est_row[3 + i] = v[i], est_row[15 + i] = omega_meas[i];
-    for (int i = 0; i < 9; ++i) est_row[6 + i] = R_meas[i];
-    for (int i = 0; i < 3; ++i) est_row[18 + i] = q_meas[i], est_row[21 + i] = qd_meas[i];
+    write_estimate_row(p, v, R_meas, omega_meas, q_meas, qd_meas, est_row);
     return;
   }
-  std::memcpy(meas_in, q, 3 * sizeof(double));
-  std::memcpy(meas_in + 3, qd, 3 * sizeof(double));
-  std::memcpy(meas_in + 6, R, 9 * sizeof(double));
-  std::memcpy(meas_in + 15, omega, 3 * sizeof(double));
-  std::memcpy(meas_in + 18, noise, 12 * sizeof(double));
+  pack_measurement_input(q, qd, R, omega, noise, meas_in);
   for (int j = 0; j < 3; ++j)
     if (hold[j]) {  // the held reading, without new encoder noise
       meas_in[j] = last_q_meas[j], meas_in[3 + j] = last_qd_meas[j];
