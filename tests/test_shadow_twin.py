@@ -70,9 +70,10 @@ def test_an_onboard_driver_with_its_python_shadow(params):
     shadowed = _run(params, ControllerSpec("hfa-onboard", (("shadow_twin", True),))(params), duration=0.3)
     for signal in PLANT_SIGNALS:
         np.testing.assert_array_equal(shadowed[signal], plain[signal], err_msg=signal)
-    # The onboard column is the C step's own clock, the call column the ctypes call around it.
+    # The onboard column is the C step's own clock (the call column, the ctypes call around it, is a wall-clock
+    # figure and is not compared here: timing belongs in benchmarks/).
     np.testing.assert_array_equal(shadowed["diag_wall_onboard_step_us"], shadowed["diag_wall_step_time_us"])
-    assert np.median(shadowed["diag_wall_onboard_call_us"]) > np.median(shadowed["diag_wall_onboard_step_us"])
+    assert np.all(np.isfinite(shadowed["diag_wall_onboard_call_us"]))
     assert np.max(shadowed["diag_twin_tau_deviation"]) < 1e-9
 
 
