@@ -78,6 +78,7 @@ import numpy as np
 
 from hopopt.analysis.metrics import hop_touchdowns, timing_counts
 from hopopt.fileio import write_bytes_atomically
+from hopopt.shadow import NATIVE_TIME_KEYS, ONBOARD, twin_of
 from hopopt.sim.log import RunLog
 
 __all__ = [
@@ -100,9 +101,6 @@ ROW_KEYS = (
     "wall_onboard_call_us_median", "wall_onboard_speedup", "twin_tau_deviation_max_Nm", "twin_thrust_deviation_max_N", "twin_note",
     "fall_reasons", "scenario", "plant", "sensing", "seeds",
 )  # fmt: skip
-ONBOARD_SUFFIX = "-onboard"  # the onboard twins' names: hfa-onboard, mpc-onboard, nmpc-onboard
-# The onboard step's own clock in its diagnostics (as hopopt.shadow.NATIVE_TIME_KEYS).
-_NATIVE_TIME_KEYS = {"hfa-onboard": "diag_wall_step_time_us", "mpc-onboard": "diag_wall_compute_time_us"}
 
 
 def _log_of(run) -> RunLog:
@@ -161,7 +159,7 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
         for side, times in sides.items():
             implementation_all.setdefault(side, []).append(times)
         if "diag_wall_python_step_us" in log:  # shadowed: the loop timed both twins; the controller's own step
-            step_all.append(sides["call"] if name.endswith(ONBOARD_SUFFIX) else sides["python"])
+            step_all.append(sides["call"] if name in ONBOARD else sides["python"])
         else:
             step_all.append(log["wall_controller_step_us"])
         for key in ("diag_twin_tau_deviation", "diag_twin_thrust_deviation"):
@@ -255,12 +253,10 @@ def row_for_runs(name: str, logs: list[RunLog], rotor_radius_m: float = 0.0635) 
 
 
 def _implementation_names(name: str) -> tuple[str, str | None]:
-    """(Python name, onboard name) of a controller and its twin; an import path or nmpc-full has no onboard name."""
-    if name.endswith(ONBOARD_SUFFIX):
-        return name[: -len(ONBOARD_SUFFIX)], name
-    if name in ("hfa", "mpc", "nmpc"):
-        return name, name + ONBOARD_SUFFIX
-    return name, None
+    """(Python name, onboard name) of a controller and its twin (`hopopt.shadow.TWINS`); an import path or nmpc-full has no onboard name."""
+    if name in ONBOARD:
+        return twin_of(name), name
+    return name, twin_of(name)
 
 
 def _implementation_times(name: str, log: RunLog) -> dict[str, np.ndarray]:
@@ -274,8 +270,8 @@ def _implementation_times(name: str, log: RunLog) -> dict[str, np.ndarray]:
         return {"python": log["diag_wall_python_step_us"], "onboard": log["diag_wall_onboard_step_us"],
                 "call": log["diag_wall_onboard_call_us"]}  # fmt: skip
     step = log["wall_controller_step_us"]
-    if name.endswith(ONBOARD_SUFFIX):
-        native = _NATIVE_TIME_KEYS.get(name)
+    if name in ONBOARD:
+        native = f"diag_{NATIVE_TIME_KEYS[name]}" if name in NATIVE_TIME_KEYS else None
         return {"onboard": log[native] if native and native in log else step, "call": step}
     return {"python": step}
 
